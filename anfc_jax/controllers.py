@@ -1,0 +1,163 @@
+"""ANFC, ANC and PID as pairs of pure functions ``init`` / ``step`` (SPEC §4).
+
+Every gain is in the explicit ``params`` pytree argument; the static ``SimConfig`` holds
+only structure (sample time, gain form, recovery on/off). A controller step sees the
+measurement at sample t_k, returns the torque command for [t_k, t_k+1) and its new state
+(CTDs, reservoir and adaptive weights already advanced to t_k+1).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax.numpy as jnp
+
+from . import ctd, esn, funnel
+from .params import DSCParams, PIDParams, SimConfig
+
+
+class Measurement(NamedTuple):
+    t: Any  # s
+    x: Any  # (4,) [θl, θ̇l, θm, θ̇m]
+    xd: Any  # rad, reference
+    xd_dot: Any  # rad/s, exact reference derivative
+    u_max: Any  # N·m, actuator limit (for anti-windup)
+
+
+class Info(NamedTuple):
+    e: Any  # (4,) error surfaces e1..e4 (e1 = x1 − x_d for every controller)
+    wnorm: Any  # (2,) ‖Ŵ1‖, ‖Ŵ2‖
+
+
+class Controller(NamedTuple):
+    name: str
+    init: Callable  # (params, meas, cfg) -> state
+    step: Callable  # (params, state, meas, cfg) -> (state, u_cmd, Info)
+
+
+# ------------------------------------------------------------------------------ DSC (ANFC/ANC)
+
+class DSCState(NamedTuple):
+    ctd: Any  # (4, 2) CTD states [ϑ_i, υ_i] for inputs (x_d, α1, α2, α3)
+    X: Any  # (N,) reservoir state, Φ = X
+    W: Any  # (2, N) adaptive weights Ŵ1, Ŵ2
+    beta: Any  # (4,) funnel widening β_i (widen-and-relax)
+
+
+class _Law(NamedTuple):
+    u: Any
+    e: Any  # (4,)
+    alphas: Any  # (4,) CTD inputs (x_d, α1, α2, α3)
+    g2: Any  # adaptation drive of Ŵ1: ξ2(1+|z2|)z2 (ANC: e2)
+    g4: Any
+    beta: Any  # (4,)
+
+
+def _law(p: DSCParams, ups, Phi, W, beta, meas: Measurement, cfg: SimConfig, funnel_on: bool) -> _Law:
+    """The resolved DSC law of SPEC §4 for one sample."""
+    x1, x2, x3, x4 = meas.x[0], meas.x[1], meas.x[2], meas.x[3]
+    mdl = p.model
+    if funnel_on:
+        fe = funnel.boundary(meas.t, p.phi0, p.phiinf, p.a)
+        decay = jnp.exp(-cfg.h / p.rec_tau)
+    betas = []
+
+    def surface(i, e):
+        """(v_i, adaptation drive) such that ż_i = ξ_i·w_i (funnel) or ė_i = −k_i e_i (ANC)."""
+        if not funnel_on:
+            betas.append(jnp.zeros_like(e))
+            return -p.k[i] * e, e
+        F, Fdot = fe.F[i], fe.Fdot[i]
+        b = funnel.widen(beta[i], e, F, p.rec_eps, decay) if cfg.recovery else jnp.zeros_like(e)
+        betas.append(b)
+        z, xi = funnel.transform(e, F + b, p.rec_eps)
+        w = -p.k[i] * xi * z if cfg.gain_form == "paper" else -p.k[i] * z
+        one_z = 1.0 + jnp.abs(z)
+        return (z * Fdot + w) / one_z, xi * one_z * z
+
+    e1 = x1 - meas.xd
+    v1, _ = surface(0, e1)
+    a1 = ups[0] + v1
+    e2 = x2 - a1
+    v2, g2 = surface(1, e2)
+    a2 = x1 + (mdl.J_l / mdl.k) * (v2 + ups[1] - W[0] @ Phi) + (mdl.b_l / mdl.k) * x2
+    e3 = x3 - a2
+    v3, _ = surface(2, e3)
+    a3 = ups[2] + v3
+    e4 = x4 - a3
+    v4, g4 = surface(3, e4)
+    u = mdl.J_m * (v4 + ups[3] - W[1] @ Phi) + mdl.b_m * x4 + mdl.k * (x3 - x1)
+    return _Law(u, jnp.stack([e1, e2, e3, e4]), jnp.stack([meas.xd, a1, a2, a3]), g2, g4,
+                jnp.stack(betas))
+
+
+def _dsc_init(funnel_on: bool):
+    def init(p: DSCParams, meas: Measurement, cfg: SimConfig) -> DSCState:
+        n = p.esn.W_unit.shape[0]
+        dtype = jnp.result_type(meas.x)
+        X = jnp.zeros((n,), dtype)
+        W = jnp.zeros((2, n), dtype)
+        ups = jnp.stack([jnp.asarray(meas.xd_dot, dtype), *([jnp.zeros((), dtype)] * 3)])
+        law = _law(p, ups, X, W, jnp.zeros((4,), dtype), meas, cfg, funnel_on)
+        return DSCState(ctd.ctd_init(law.alphas, ups), X, W, jnp.zeros((4,), dtype))
+    return init
+
+
+def _dsc_step(funnel_on: bool):
+    def step(p: DSCParams, s: DSCState, meas: Measurement, cfg: SimConfig):
+        Phi = s.X
+        law = _law(p, s.ctd[:, 1], Phi, s.W, s.beta, meas, cfg, funnel_on)
+        new_ctd = ctd.ctd_step(s.ctd, law.alphas, p.lam, p.m, cfg.h, cfg.ctd_substeps)
+        new_X = esn.esn_step(s.X, meas.x, cfg.h, p.esn)
+        dW = jnp.stack([p.gamma[0] * (law.g2 * Phi - p.sigma[0] * s.W[0]),
+                        p.gamma[1] * (law.g4 * Phi - p.sigma[1] * s.W[1])])
+        new_W = s.W + cfg.h * dW
+        wnorm = jnp.sqrt(jnp.sum(jnp.square(s.W), axis=-1))
+        return DSCState(new_ctd, new_X, new_W, law.beta), law.u, Info(law.e, wnorm)
+    return step
+
+
+def dsc_initial_errors(p: DSCParams, meas: Measurement, cfg: SimConfig, funnel_on: bool = True):
+    """Error surfaces e_i(0) the law sees at start (CTDs initialised at their inputs)."""
+    s = _dsc_init(funnel_on)(p, meas, cfg)
+    return _law(p, s.ctd[:, 1], s.X, s.W, s.beta, meas, cfg, funnel_on).e
+
+
+ANFC = Controller("anfc", _dsc_init(True), _dsc_step(True))
+ANC = Controller("anc", _dsc_init(False), _dsc_step(False))
+
+
+# ------------------------------------------------------------------------------------- PID
+
+class PIDState(NamedTuple):
+    integ: Any  # rad·s, ∫e dt
+
+
+def _pid_law(p: PIDParams, s: PIDState, meas: Measurement):
+    e = meas.xd - meas.x[0]
+    edot = meas.xd_dot - meas.x[1]
+    return e, edot, p.kp * e + p.ki * s.integ + p.kd * edot
+
+
+def _pid_init(p: PIDParams, meas: Measurement, cfg: SimConfig) -> PIDState:
+    return PIDState(jnp.zeros((), jnp.result_type(meas.x)))
+
+
+def _pid_step(p: PIDParams, s: PIDState, meas: Measurement, cfg: SimConfig):
+    e, edot, u = _pid_law(p, s, meas)
+    # clamping anti-windup: freeze the integrator while saturated and pushing further out
+    windup = (jnp.abs(u) > meas.u_max) & (e * u > 0)
+    integ = jnp.where(windup, s.integ, s.integ + cfg.h * e)
+    zero = jnp.zeros_like(e)
+    return PIDState(integ), u, Info(jnp.stack([-e, -edot, zero, zero]), jnp.stack([zero, zero]))
+
+
+PID = Controller("pid", _pid_init, _pid_step)
+
+CONTROLLER_BY_NAME = {"anfc": ANFC, "anc": ANC, "pid": PID}
+
+
+def get_controller(name: str) -> Controller:
+    try:
+        return CONTROLLER_BY_NAME[name]
+    except KeyError:
+        raise ValueError(f"controller must be one of {sorted(CONTROLLER_BY_NAME)}, got {name!r}") from None

@@ -1,0 +1,43 @@
+"""Continuous tracking differentiator (SPEC §2, paper Eq. 14 with the exponent m restored).
+
+    δ = ϑ − x_r
+    ϑ̇ = υ − λ1·|δ|^((m+1)/2)·sgn(δ) − λ2·δ
+    υ̇ = −λ3·|δ|^m·sgn(δ) − λ4·δ
+
+ϑ ≈ x_r and υ ≈ ẋ_r. The input x_r is held over a control sample and the CTD is integrated
+by RK4. State layout: (..., 2) = [ϑ, υ]; λ has shape (..., 4).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .plant import rk4
+
+SPOW_EPS = 1e-9  # smoothing radius of |δ|^p·sgn(δ) at the origin (units of δ)
+
+
+def spow(d, p, eps=SPOW_EPS):
+    """|d|^p·sgn(d), written as d·(d² + ε²)^((p−1)/2).
+
+    Equal to the exact power up to a relative 1e-6 for |d| > 1e3·ε; value 0 and slope
+    ε^(p−1) (finite) at d = 0, and a finite derivative in p, so jax.grad never sees NaN.
+    """
+    return d * jnp.power(d * d + eps * eps, 0.5 * (p - 1.0))
+
+
+def ctd_rhs(s, x_r, lam, m):
+    delta = s[..., 0] - x_r
+    l1, l2, l3, l4 = lam[..., 0], lam[..., 1], lam[..., 2], lam[..., 3]
+    dth = s[..., 1] - l1 * spow(delta, 0.5 * (m + 1.0)) - l2 * delta
+    dup = -l3 * spow(delta, m) - l4 * delta
+    return jnp.stack([dth, dup], axis=-1)
+
+
+def ctd_step(s, x_r, lam, m, h, substeps=1):
+    """Advance CTD state(s) s = [ϑ, υ] over h with x_r held."""
+    return rk4(lambda ss, _t: ctd_rhs(ss, x_r, lam, m), s, 0.0, h / substeps, substeps)
+
+
+def ctd_init(x_r0, xdot_r0=0.0):
+    """Start at the input (ϑ(0) = x_r(0)) so no fake derivative spike is injected."""
+    return jnp.stack([jnp.asarray(x_r0), jnp.broadcast_to(jnp.asarray(xdot_r0), jnp.shape(x_r0))], axis=-1)

@@ -1,0 +1,42 @@
+"""Echo state network compensator (SPEC §5, paper Eq. 4).
+
+    Ẋ = C·(−leak·X + tanh(gain·W_in·s(x) + ρ·W·X)),   Φ = X
+
+W is a seeded random N×N matrix normalised to spectral radius 1 (so ρ is the spectral
+radius actually used); W_in is uniform in [−1, 1]. s(x) = input_scale ⊙ (x1, x2, x3 − x1, x4):
+raw angles of ±9 rad would saturate tanh. X is integrated by explicit Euler at the
+control sample (h·C·leak ≪ 1 for the defaults).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .params import ESNParams
+
+
+def make_esn(n: int = 6, seed: int = 0, rho: float = 0.9, input_gain: float = 1.0,
+             input_scale=(0.1, 0.1, 10.0, 0.1), C: float = 50.0, leak: float = 1.0) -> ESNParams:
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"esn.n must be an integer >= 1, got {n!r}")
+    rng = np.random.default_rng(seed)
+    W = rng.standard_normal((n, n))
+    radius = np.max(np.abs(np.linalg.eigvals(W)))
+    W_unit = W / radius if radius > 0 else W
+    W_in = rng.uniform(-1.0, 1.0, (n, 4))
+    return ESNParams(W_unit=W_unit, W_in_unit=W_in, rho=float(rho), input_gain=float(input_gain),
+                     input_scale=np.asarray(input_scale, dtype=float), C=float(C), leak=float(leak))
+
+
+def esn_input(x, p: ESNParams):
+    s = jnp.stack([x[..., 0], x[..., 1], x[..., 2] - x[..., 0], x[..., 3]], axis=-1)
+    return s * p.input_scale
+
+
+def esn_step(X, x, h, p: ESNParams):
+    """One Euler step of the reservoir state X (N,) driven by plant state x (4,)."""
+    W = jax.lax.stop_gradient(p.W_unit)
+    W_in = jax.lax.stop_gradient(p.W_in_unit)
+    pre = p.input_gain * (W_in @ esn_input(x, p)) + p.rho * (W @ X)
+    return X + h * p.C * (-p.leak * X + jnp.tanh(pre))

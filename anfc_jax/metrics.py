@@ -1,0 +1,84 @@
+"""Run metrics, accumulated online inside the scan (so batch runs need not store trajectories)."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+
+class Acc(NamedTuple):
+    n: jnp.ndarray  # samples seen
+    n_after: jnp.ndarray  # samples at t >= transient
+    sum_e1sq: jnp.ndarray
+    sum_e1sq_after: jnp.ndarray
+    sum_abs_e1: jnp.ndarray
+    max_abs_e1: jnp.ndarray
+    max_abs_e1_after: jnp.ndarray
+    viol: jnp.ndarray  # (4,) samples with |e_i| >= F_i
+    max_depth: jnp.ndarray  # (4,) max(|e_i| − F_i, 0)
+    peak_u: jnp.ndarray  # max |u| applied
+    tv_u: jnp.ndarray  # Σ |u_k − u_{k−1}|
+    u_prev: jnp.ndarray
+    t_div: jnp.ndarray  # first time flagged divergent (inf = never)
+
+
+def acc_init(dtype) -> Acc:
+    z = jnp.zeros((), dtype)
+    return Acc(z, z, z, z, z, z, z, jnp.zeros((4,), dtype), jnp.zeros((4,), dtype), z, z, z,
+               jnp.array(jnp.inf, dtype))
+
+
+def acc_update(a: Acc, t, after, e, viol, depth, u, diverged, h) -> Acc:
+    e1 = e[0]
+    ae = jnp.abs(e1)
+    af = after.astype(e1.dtype)
+    first = a.n == 0
+    return Acc(
+        n=a.n + 1,
+        n_after=a.n_after + af,
+        sum_e1sq=a.sum_e1sq + e1 * e1,
+        sum_e1sq_after=a.sum_e1sq_after + af * e1 * e1,
+        sum_abs_e1=a.sum_abs_e1 + h * ae,
+        max_abs_e1=jnp.maximum(a.max_abs_e1, ae),
+        max_abs_e1_after=jnp.maximum(a.max_abs_e1_after, af * ae),
+        viol=a.viol + viol.astype(e1.dtype),
+        max_depth=jnp.maximum(a.max_depth, depth),
+        peak_u=jnp.maximum(a.peak_u, jnp.abs(u)),
+        tv_u=a.tv_u + jnp.where(first, 0.0, jnp.abs(u - a.u_prev)),
+        u_prev=u,
+        t_div=jnp.where(diverged & ~jnp.isfinite(a.t_div), t, a.t_div),
+    )
+
+
+def acc_finish(a: Acc, diverged) -> dict:
+    """Metric dict (JAX arrays; batch dims are carried through)."""
+    n_after = jnp.maximum(a.n_after, 1.0)
+    return {
+        "max_abs_e1": a.max_abs_e1,
+        "max_abs_e1_after": a.max_abs_e1_after,
+        "rms_e1": jnp.sqrt(a.sum_e1sq / a.n),
+        "rms_e1_after": jnp.sqrt(a.sum_e1sq_after / n_after),
+        "iae_e1": a.sum_abs_e1,
+        "violation_fraction": a.viol[..., 0] / a.n,
+        "violation_fraction_per_surface": a.viol / a.n[..., None],
+        "max_violation_depth": a.max_depth[..., 0],
+        "max_violation_depth_per_surface": a.max_depth,
+        "peak_abs_u": a.peak_u,
+        "tv_u": a.tv_u,
+        "diverged": diverged,
+        "t_diverged": a.t_div,
+    }
+
+
+def to_python(metrics: dict) -> dict:
+    """Metric dict of one run as JSON-ready Python values (inf -> None)."""
+    out = {}
+    for k, v in metrics.items():
+        arr = np.asarray(v)
+        if arr.dtype == bool:
+            out[k] = bool(arr) if arr.ndim == 0 else arr.tolist()
+        else:
+            vals = [None if not np.isfinite(x) else float(x) for x in arr.reshape(-1)]
+            out[k] = vals[0] if arr.ndim == 0 else vals
+    return out
