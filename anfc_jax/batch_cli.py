@@ -1,0 +1,163 @@
+"""``anfc compare`` and ``anfc sweep``: parse, validate, run the batch, write the outputs.
+
+``register(subparsers)`` adds both sub-commands to the main ``anfc`` parser; ``main(argv)``
+is a stand-alone entry (``python -m anfc_jax.batch_cli compare ...``) with the same parsers.
+Every bad input raises ValueError before anything is written (one line, exit status 2).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+from . import families, plant_draws
+
+PROG = "anfc"
+
+
+def _csv_list(allowed, what):
+    def parse(s: str) -> tuple:
+        items = tuple(x.strip() for x in s.split(",") if x.strip())
+        for x in items:
+            if x not in allowed:
+                raise argparse.ArgumentTypeError(f"unknown {what} {x!r}; choose from {list(allowed)}")
+        return items
+    return parse
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="results folder (created)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="cases per chunk (default: sized to free memory, at most 512, a multiple of the device count)")
+    p.add_argument("--resume", action="store_true", help="continue the run stored in --out (same configuration)")
+    p.add_argument("--dtype", default="float64", choices=("float32", "float64"))
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-figures", action="store_true", help="tables only")
+
+
+def register(subparsers) -> None:
+    c = subparsers.add_parser("compare", help="ANFC vs ANC vs PID over many references and plant draws",
+                              description="Run ANFC, ANC and PID on the same N seeded references and plant "
+                                          "draws; write runs.csv, summary.{json,csv,md} and figures.")
+    c.add_argument("--n", type=int, default=4096, help="number of cases (reference × plant draw), default 4096")
+    c.add_argument("--preset-anfc", default="default", help="preset name or TOML path for ANFC (default: default)")
+    c.add_argument("--preset-anc", default="default", help="preset name or TOML path for ANC")
+    c.add_argument("--preset-pid", default="default", help="preset name or TOML path for PID")
+    c.add_argument("--families", type=_csv_list(families.FAMILIES, "reference family"),
+                   default=families.FAMILIES, help=f"comma list of {','.join(families.FAMILIES)} (default: all)")
+    c.add_argument("--plants", type=_csv_list(plant_draws.PLANT_KINDS, "plant draw"),
+                   default=plant_draws.PLANT_KINDS,
+                   help=f"comma list of {','.join(plant_draws.PLANT_KINDS)} (default: all)")
+    c.add_argument("--plant-variation", type=float, default=20.0, metavar="PCT",
+                   help="± %% range of the perturbed plant draws (default 20)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--horizon", type=float, default=None, help="s (default: the ANFC preset's, 20 s)")
+    c.add_argument("--transient", type=float, default=None, help="s, start of the *_after metrics")
+    c.add_argument("--ramp", type=float, default=None, help="s, reference ramp-in (default: preset's; 0 = raw)")
+    c.add_argument("--worst", type=int, default=3, help="worst runs per controller to plot (default 3)")
+    _common(c)
+    c.set_defaults(func=cmd_compare)
+
+    s = subparsers.add_parser("sweep", help="grid or random sweep over plant/controller parameters (TOML)",
+                              description="Sweep plant or controller parameters given in a TOML file; "
+                                          "see docs/compare.md for the format.")
+    s.add_argument("--config", required=True, help="sweep TOML file")
+    _common(s)
+    s.set_defaults(func=cmd_sweep)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse errors (unknown flags, bad ints) become ValueError: one line, exit 2 via guarded."""
+
+    def error(self, message):
+        raise ValueError(message)
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr)
+
+
+def _device_line() -> str:
+    import jax
+    d = jax.devices()
+    return f"{len(d)} × {d[0].platform} device(s), {jax.process_count()} process(es)"
+
+
+def cmd_compare(args) -> int:
+    from . import batch, compare
+    from .cliutil import enable_x64
+
+    if args.worst < 0:
+        raise ValueError(f"--worst must be >= 0, got {args.worst}")
+    if args.chunk is not None and args.chunk <= 0:
+        raise ValueError(f"--chunk must be an integer > 0, got {args.chunk}")
+    enable_x64(args.dtype)
+    cfg = compare.CompareConfig(
+        n=args.n, presets=(args.preset_anfc, args.preset_anc, args.preset_pid),
+        families=tuple(args.families), plants=tuple(args.plants), variation_pct=args.plant_variation,
+        seed=args.seed, horizon=args.horizon, transient=args.transient, ramp=args.ramp, dtype=args.dtype)
+    r = compare.resolve(cfg)
+    chunk = batch.prepare(args.out, "compare", compare.config_dict(r), args.chunk, cfg.n, args.resume)
+    _log(f"anfc compare: N={cfg.n}, 3 controllers, chunk {chunk}, horizon {r.horizon:g} s, "
+         f"{args.dtype}, {_device_line()}")
+    t0 = time.time()
+    rows = batch.run_study(compare.study(r), args.out, chunk, progress=not args.no_progress, log=_log)
+    t_runs = time.time() - t0
+    summary = compare.write_outputs(r, rows, args.out, worst_k=args.worst, figures=not args.no_figures)
+    _write_timing(args.out, t_runs, time.time() - t0, chunk)
+    print(compare.markdown_table(summary))
+    _log(f"wrote {len(rows)} rows to {os.path.join(args.out, 'runs.csv')} ({t_runs:.1f} s of runs)")
+    return 0
+
+
+def _write_timing(out: str, t_runs: float, t_total: float, chunk: int) -> None:
+    import jax
+    from . import io
+    io.write_json(os.path.join(out, "timing.json"), {
+        "wall_s_runs": round(t_runs, 3), "wall_s_total": round(t_total, 3), "chunk": chunk,
+        "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
+        "cpu_count": os.cpu_count(), "note": "this invocation only (a resumed run times only the rest)"})
+
+
+def cmd_sweep(args) -> int:
+    from . import batch, sweep
+    from .cliutil import enable_x64
+
+    if args.chunk is not None and args.chunk <= 0:
+        raise ValueError(f"--chunk must be an integer > 0, got {args.chunk}")
+    sw = sweep.load(args.config)  # validates names and ranges before x64 matters
+    enable_x64(args.dtype)
+    r = sweep.resolve(sw, args.dtype)
+    chunk = batch.prepare(args.out, "sweep", sweep.config_dict(r), args.chunk, r.n_cases, args.resume)
+    _log(f"anfc sweep: {len(r.points)} points × {sw.n_refs} references × {len(sw.controllers)} controllers, "
+         f"chunk {chunk}, horizon {r.horizon:g} s, {args.dtype}, {_device_line()}")
+    t0 = time.time()
+    rows = batch.run_study(sweep.study(r), args.out, chunk, progress=not args.no_progress, log=_log)
+    t_runs = time.time() - t0
+    summary = sweep.write_outputs(r, rows, args.out, figures=not args.no_figures)
+    _write_timing(args.out, t_runs, time.time() - t0, chunk)
+    print(sweep.markdown_table(r, summary))
+    _log(f"wrote {len(rows)} rows to {os.path.join(args.out, 'runs.csv')} ({t_runs:.1f} s of runs)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="anfc batch commands (compare, sweep)")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    register(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    from .cliutil import guarded
+
+    def run(a):
+        args = build_parser().parse_args(a)
+        return args.func(args)
+    return guarded(PROG, run, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,137 @@
+"""Figures of ``anfc compare`` and ``anfc sweep`` (matplotlib, Agg, written atomically)."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from . import io
+
+COLORS = {"anfc": "tab:blue", "anc": "tab:orange", "pid": "tab:green"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def cdf_figure(rows: Sequence[dict], controllers: Sequence[str], phiinf1: float, phi01: float, path: str):
+    """Empirical CDF of max|e1|/φ∞1 per controller (log x), with F1(0)/φ∞1 and 1 marked."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.0, 3.8), dpi=110)
+    for ctl in controllers:
+        v = np.sort([float(r["max_abs_e1"]) / phiinf1 for r in rows if r["controller"] == ctl])
+        if v.size == 0:
+            continue
+        ndiv = sum(int(r["diverged"]) for r in rows if r["controller"] == ctl)
+        y = np.arange(1, v.size + 1) / v.size
+        ax.step(np.maximum(v, 1e-6), y, where="post", color=COLORS.get(ctl), lw=1.6,
+                label=f"{ctl.upper()} (n={v.size}, diverged {ndiv})")
+    ax.axvline(1.0, color="k", ls="--", lw=0.8)
+    ax.axvline((phi01 + phiinf1) / phiinf1, color="k", ls=":", lw=0.8)
+    ax.text(1.0, 0.02, " φ∞1", fontsize=8)
+    ax.text((phi01 + phiinf1) / phiinf1, 0.1, " F1(0)", fontsize=8)
+    ax.set_xscale("log")
+    ax.set_xlabel("max|e1| / φ∞1 over the run")
+    ax.set_ylabel("fraction of runs")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def violation_figure(by_family: dict, by_plant: dict, path: str):
+    """Grouped bars: funnel-violation rate per reference family and per plant draw."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.4), dpi=110, gridspec_kw={"width_ratios": [5, 4]})
+    for ax, table, title in ((axes[0], by_family, "reference family"), (axes[1], by_plant, "plant draw")):
+        ctls = list(table)
+        groups = sorted({g for d in table.values() for g in d})
+        w = 0.8 / max(len(ctls), 1)
+        x = np.arange(len(groups))
+        for j, ctl in enumerate(ctls):
+            ax.bar(x + (j - (len(ctls) - 1) / 2) * w, [table[ctl].get(g, np.nan) for g in groups], w,
+                   color=COLORS.get(ctl), label=ctl.upper())
+        ax.set_xticks(x, groups, fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_xlabel(title)
+        ax.set_ylabel("violation rate")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def worst_figure(traces: dict, path: str):
+    """e1(t) of the worst runs of each controller (rows) with the funnel ±F1(t)."""
+    plt = _plt()
+    ctls = [c for c in traces if traces[c]]
+    k = max((len(traces[c]) for c in ctls), default=1)
+    fig, axes = plt.subplots(len(ctls), k, figsize=(3.3 * k, 2.3 * len(ctls)), dpi=100, squeeze=False)
+    for i, ctl in enumerate(ctls):
+        for j in range(k):
+            ax = axes[i, j]
+            if j >= len(traces[ctl]):
+                ax.axis("off")
+                continue
+            meta, row, t, e1, F1 = traces[ctl][j]
+            ax.fill_between(t, -F1, F1, color="0.85", lw=0, label="±F1")
+            ax.plot(t, e1, color=COLORS.get(ctl), lw=0.9, label="e1")
+            lim = max(float(np.max(np.abs(e1))), float(np.max(F1))) * 1.1
+            ax.set_ylim(-lim, lim)
+            tag = " diverged" if int(row["diverged"]) else ""
+            ax.set_title(f"{ctl.upper()} case {meta['case']}: {meta['family']}, {meta['plant_kind']}{tag}\n"
+                         f"max|e1| = {float(row['max_abs_e1']):.3g} rad", fontsize=7)
+            ax.tick_params(labelsize=7)
+            if i == len(ctls) - 1:
+                ax.set_xlabel("t (s)", fontsize=7)
+            if j == 0:
+                ax.set_ylabel("e1 (rad)", fontsize=7)
+    axes[0, 0].legend(fontsize=6, loc="upper right")
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def heatmap_figure(xname: str, xs, yname: str, ys, values: dict, label: str, path: str):
+    """One heat map per controller of ``values[ctl]`` (shape (len(ys), len(xs)))."""
+    plt = _plt()
+    ctls = list(values)
+    fig, axes = plt.subplots(1, len(ctls), figsize=(3.6 * len(ctls) + 0.8, 3.2), dpi=110, squeeze=False)
+    allv = np.concatenate([np.ravel(v) for v in values.values()])
+    finite = allv[np.isfinite(allv)]
+    vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    im = None
+    for ax, ctl in zip(axes[0], ctls):
+        im = ax.imshow(values[ctl], origin="lower", aspect="auto", vmin=vmin, vmax=vmax, cmap="viridis")
+        ax.set_xticks(range(len(xs)), [f"{v:.3g}" for v in xs], fontsize=7, rotation=45)
+        ax.set_yticks(range(len(ys)), [f"{v:.3g}" for v in ys], fontsize=7)
+        ax.set_xlabel(xname, fontsize=8)
+        ax.set_ylabel(yname, fontsize=8)
+        ax.set_title(ctl.upper(), fontsize=9)
+        for (yi, xi), v in np.ndenumerate(values[ctl]):
+            ax.text(xi, yi, f"{v:.2g}", ha="center", va="center", fontsize=6, color="w")
+    fig.colorbar(im, ax=axes[0].tolist(), label=label)
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def line_figure(xname: str, xs, values: dict, label: str, path: str):
+    """One-parameter sweeps: the metric against the parameter, one line per controller."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.5), dpi=110)
+    for ctl, v in values.items():
+        ax.plot(xs, v, "o-", color=COLORS.get(ctl), label=ctl.upper())
+    ax.set_xlabel(xname)
+    ax.set_ylabel(label)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
