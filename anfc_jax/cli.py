@@ -1,0 +1,279 @@
+"""The ``anfc`` command: reproduce the paper's comparison, simulate one run, list presets.
+
+Thin layer: parse, validate into frozen config, call the library, write outputs atomically.
+Bad input raises ValueError, printed as one line with exit status 2 (``cliutil.guarded``).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+import tomllib
+
+import numpy as np
+
+from . import cliutil, io, presets
+
+CASE_TITLES = {"case1": "Case 1: $x_d = 7\\sin(2\\pi t/4)$", "case2": "Case 2: $x_d = 9\\sin(2\\pi t/6)$"}
+RUN_KEYS = ("controller", "case", "x0", "reference")
+REF_KINDS = {
+    "sine": ("amplitude", "period", "phase"),
+    "multisine": ("amplitudes", "periods", "phases"),
+    "chirp": ("amplitude", "f0", "f1", "T"),
+    "p2p": ("moves", "offset"),
+}
+
+
+def _with_horizon(p: presets.Preset, horizon) -> presets.Preset:
+    if horizon is not None:
+        if not horizon > 0:
+            raise ValueError(f"--horizon must be > 0 seconds, got {horizon!r}")
+        p = p.replace(sim=p.sim.replace(horizon=float(horizon)))
+    return p.validate()
+
+
+def _summary(m: dict, controller: str, transient: float) -> dict:
+    out = {
+        f"max_abs_e1_after_{transient:g}s": m["max_abs_e1_after"],
+        "rms_e1": m["rms_e1"],
+        "violation_fraction": m["violation_fraction"],
+        "max_violation_depth": m["max_violation_depth"],
+        "peak_abs_u": m["peak_abs_u"],
+        "diverged": m["diverged"],
+        "max_abs_e1": m["max_abs_e1"],
+        "iae_e1": m["iae_e1"],
+        "tv_u": m["tv_u"],
+        "t_diverged": m["t_diverged"],
+    }
+    if controller == "anfc":
+        out["violation_fraction_per_surface"] = m["violation_fraction_per_surface"]
+        out["max_violation_depth_per_surface"] = m["max_violation_depth_per_surface"]
+    return out
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, list):
+        return "/".join(_fmt(x) for x in v)
+    return f"{v:.4g}"
+
+
+def metrics_markdown(table: dict, preset: presets.Preset) -> str:
+    tr = preset.sim.transient
+    key = f"max_abs_e1_after_{tr:g}s"
+    lines = [f"# Metrics: preset `{preset.name}`, horizon {preset.sim.horizon:g} s, h = {preset.sim.h:g} s",
+             "",
+             f"F1 = {preset.anfc.phi0[0]:g}·exp(−{preset.anfc.a[0]:g}t) + {preset.anfc.phiinf[0]:g} rad "
+             "(the ANFC tracking funnel, applied to every controller).", "",
+             f"| case | controller | max\\|e1\\| after {tr:g} s [rad] | RMS e1 [rad] | share \\|e1\\| ≥ F1 | "
+             "max depth [rad] | peak \\|u\\| [N·m] | diverged |",
+             "|---|---|---|---|---|---|---|---|"]
+    for case, rows in table.items():
+        for c, m in rows.items():
+            div = _fmt(m["diverged"]) + (f" (t = {m['t_diverged']:.3g} s)" if m["diverged"] else "")
+            lines.append(f"| {case} | {c.upper()} | {_fmt(m[key])} | {_fmt(m['rms_e1'])} | "
+                         f"{_fmt(m['violation_fraction'])} | {_fmt(m['max_violation_depth'])} | "
+                         f"{_fmt(m['peak_abs_u'])} | {div} |")
+    anfc_rows = [(case, rows["anfc"]) for case, rows in table.items() if "anfc" in rows]
+    if anfc_rows:
+        lines += ["", "ANFC share of samples outside each funnel F1..F4: "
+                  + "; ".join(f"{case}: {_fmt(m['violation_fraction_per_surface'])}" for case, m in anfc_rows)]
+    return "\n".join(lines) + "\n"
+
+
+def _run_one(preset: presets.Preset, controller: str, ref, x0=None):
+    from .rollout import check_initial_errors, rollout
+
+    params = preset.params(controller)
+    if controller == "anfc":
+        check_initial_errors(params, ref, preset.sim, x0)
+    return rollout(controller, params, preset.plant, ref, preset.spec, preset.sim, x0=x0)
+
+
+def cmd_reproduce(args) -> int:
+    from tqdm import tqdm
+
+    from . import metrics, plots, references
+
+    cliutil.enable_x64(args.dtype)
+    preset = _with_horizon(presets.load(args.preset), args.horizon)
+    out = cliutil.prepare_out(args.out)
+    table, records = {}, {}
+    jobs = [(case, c) for case in references.PAPER_CASES for c in ("anfc", "anc", "pid")]
+    for case, c in tqdm(jobs, desc="reproduce", unit="run", file=sys.stderr):
+        ref = references.paper_case(case, preset.ramp)
+        res = _run_one(preset, c, ref)
+        table.setdefault(case, {})[c] = _summary(metrics.to_python(res.metrics), c, preset.sim.transient)
+        records.setdefault(case, {})[c] = res.record
+    for case in records:
+        plots.plot_case(records[case], f"{CASE_TITLES[case]} — preset {preset.name}",
+                        os.path.join(out, f"{case}.png"))
+    io.write_json(os.path.join(out, "metrics.json"), table)
+    md = metrics_markdown(table, preset)
+    io.write_text(os.path.join(out, "metrics.md"), md)
+    io.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
+    print(md)
+    print(f"wrote {out}/metrics.json, metrics.md, case1.png, case2.png, preset.toml")
+    return 0
+
+
+def _num(where, v):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{where} must be a number, got {v!r}")
+    return float(v)
+
+
+def reference_from_dict(d: dict, ramp: float):
+    """A reference from a [run.reference] table: kind = sine | multisine | chirp | p2p."""
+    from . import references
+
+    if not isinstance(d, dict):
+        raise ValueError(f"run.reference must be a table, got {d!r}")
+    kind = d.get("kind")
+    if kind not in REF_KINDS:
+        raise ValueError(f"run.reference.kind must be one of {sorted(REF_KINDS)}, got {kind!r}")
+    allowed = REF_KINDS[kind] + ("kind", "ramp")
+    unknown = sorted(set(d) - set(allowed))
+    if unknown:
+        raise ValueError(f"unknown key run.reference.{unknown[0]} for kind {kind!r}; allowed: {sorted(allowed)}")
+    ramp = _num("run.reference.ramp", d.get("ramp", ramp))
+    if kind == "sine":
+        return references.sine(_num("run.reference.amplitude", d.get("amplitude", 7.0)),
+                               _num("run.reference.period", d.get("period", 4.0)),
+                               _num("run.reference.phase", d.get("phase", 0.0)), ramp=ramp)
+    if kind == "multisine":
+        return references.multisine(d.get("amplitudes", []), d.get("periods", []), d.get("phases"), ramp=ramp)
+    if kind == "chirp":
+        return references.chirp(*(_num(f"run.reference.{k}", d.get(k, dv)) for k, dv in
+                                  (("amplitude", 1.0), ("f0", 0.1), ("f1", 2.0), ("T", 10.0))), ramp=ramp)
+    return references.point_to_point(d.get("moves", []), _num("run.reference.offset", d.get("offset", 0.0)))
+
+
+def _load_config(args):
+    """(preset, controller, ref, x0) from --config FILE.toml (a preset plus an optional [run])."""
+    from . import references
+
+    if args.config is None:
+        preset = _with_horizon(presets.load(args.preset), args.horizon)
+        run = {}
+    else:
+        try:
+            with open(args.config, "rb") as fh:
+                d = tomllib.load(fh)
+        except OSError as exc:
+            raise ValueError(f"cannot read --config {args.config!r}: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"--config {args.config!r} is not valid TOML: {exc}") from None
+        run = d.pop("run", {})
+        if not isinstance(run, dict):
+            raise ValueError(f"[run] must be a table, got {run!r}")
+        unknown = sorted(set(run) - set(RUN_KEYS))
+        if unknown:
+            raise ValueError(f"unknown key run.{unknown[0]}; allowed keys of [run]: {sorted(RUN_KEYS)}")
+        base = presets.load(args.preset) if args.preset != "default" else None
+        preset = _with_horizon(presets.from_dict(d, base), args.horizon)
+    controller = args.controller or run.get("controller", "anfc")
+    if controller not in ("anfc", "anc", "pid"):
+        raise ValueError(f"controller must be one of ['anc', 'anfc', 'pid'], got {controller!r}")
+    if "reference" in run and "case" in run:
+        raise ValueError("[run] takes either case or reference, not both")
+    if "reference" in run:
+        ref = reference_from_dict(run["reference"], preset.ramp)
+    else:
+        ref = references.paper_case(args.case or run.get("case", "case1"), preset.ramp)
+    x0 = run.get("x0")
+    if x0 is not None:
+        if not (isinstance(x0, list) and len(x0) == 4):
+            raise ValueError(f"run.x0 must be a list of 4 numbers [θl, θ̇l, θm, θ̇m], got {x0!r}")
+        x0 = np.array([_num(f"run.x0[{i}]", v) for i, v in enumerate(x0)])
+    return preset, controller, ref, x0
+
+
+def cmd_simulate(args) -> int:
+    from . import metrics
+
+    cliutil.enable_x64(args.dtype)
+    preset, controller, ref, x0 = _load_config(args)
+    out = cliutil.prepare_out(args.out)
+    res = _run_one(preset, controller, ref, None if x0 is None else np.asarray(x0))
+    r = res.record
+    io.write_npz(os.path.join(out, "trajectory.npz"), t=r.t, x=r.x, x_d=r.x_d, xd_dot=r.xd_dot, u=r.u,
+                 u_cmd=r.u_cmd, e=r.e, F=r.F, viol=r.viol, wnorm=r.wnorm, diverged=r.diverged)
+    m = _summary(metrics.to_python(res.metrics), controller, preset.sim.transient)
+    io.write_json(os.path.join(out, "metrics.json"), m)
+    io.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
+    key = f"max_abs_e1_after_{preset.sim.transient:g}s"
+    print(f"{controller}: max|e1| after {preset.sim.transient:g} s = {_fmt(m[key])} rad, "
+          f"share |e1| >= F1 = {_fmt(m['violation_fraction'])}, peak |u| = {_fmt(m['peak_abs_u'])} N·m, "
+          f"diverged = {_fmt(m['diverged'])}")
+    print(f"wrote {out}/trajectory.npz, metrics.json, preset.toml")
+    return 0
+
+
+def cmd_presets(args) -> int:
+    if args.action is None:
+        for n in presets.names():
+            print(f"{n:10s} {presets.get(n).description}")
+        return 0
+    if args.action != "show":
+        raise ValueError(f"presets takes 'show NAME' or nothing, got {args.action!r}")
+    if not args.name:
+        raise ValueError(f"presets show needs a NAME: one of {presets.names()} or a .toml path")
+    sys.stdout.write(presets.to_toml(presets.load(args.name)))
+    return 0
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse errors: one line, exit 2
+        raise ValueError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="anfc", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def common(p, out_default):
+        p.add_argument("--preset", default="default", help="preset name or path of a preset TOML (default: default)")
+        p.add_argument("--out", default=out_default, help=f"output folder (default: {out_default})")
+        p.add_argument("--horizon", type=float, default=None, help="simulated seconds (default: the preset's)")
+        p.add_argument("--dtype", default="float64", choices=("float32", "float64"))
+
+    p = sub.add_parser("reproduce", help="the paper's two cases with ANFC, ANC and PID: figures and metrics")
+    common(p, "out/reproduce")
+    p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("simulate", help="one closed-loop run; writes trajectory.npz and metrics.json")
+    common(p, "out/simulate")
+    p.add_argument("--config", default=None, help="preset TOML with an optional [run] table "
+                   "(controller, case or reference, x0)")
+    p.add_argument("--controller", default=None, choices=("anfc", "anc", "pid"))
+    p.add_argument("--case", default=None, choices=("case1", "case2"))
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("presets", help="list presets; 'presets show NAME' prints one as TOML")
+    p.add_argument("action", nargs="?", default=None)
+    p.add_argument("name", nargs="?", default=None)
+    p.set_defaults(func=cmd_presets)
+
+    if importlib.util.find_spec("anfc_jax.batch_cli") is not None:  # anfc compare / anfc sweep
+        from . import batch_cli
+
+        batch_cli.register(sub)
+    return ap
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+def main(argv=None) -> int:
+    return cliutil.guarded("anfc", _main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

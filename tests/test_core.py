@@ -1,0 +1,313 @@
+"""Core simulator: plant vs scipy, components, closed loop on the presets, jit/vmap/grad."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from anfc_jax import ctd, esn, funnel, plant, presets, references
+from anfc_jax.params import PlantParams
+from anfc_jax.rollout import rollout
+
+
+@pytest.fixture(scope="module")
+def default():
+    return presets.get("default")
+
+
+# ------------------------------------------------------------------------------- plant
+
+def _plant_rhs_numpy(t, x, u, p: PlantParams):
+    """Independent NumPy transcription of SPEC §1 (sigmoid form of Eq. 2, not tanh)."""
+    x1, x2, x3, x4 = x
+    d = x3 - x1
+    f_smooth = d - p.alpha * (2.0 / (1.0 + np.exp(-p.r * d)) - 1.0)
+    f = (1 - p.deadzone) * f_smooth + p.deadzone * (np.sign(d) * max(abs(d) - p.alpha, 0.0))
+    Ts = p.k * f
+
+    def fr(w, Fc, Fs):
+        return (Fc + (Fs - Fc) * np.exp(-(w / p.omega_s) ** 2)) * np.tanh(w / p.omega_c)
+
+    dl = p.dl_const + p.dl_amp * np.sin(2 * np.pi * p.dl_freq * t) + p.dl_step * (t >= p.dl_t_step)
+    dm = p.dm_const + p.dm_amp * np.sin(2 * np.pi * p.dm_freq * t) + p.dm_step * (t >= p.dm_t_step)
+    return [x2, (-p.b_l * x2 + Ts - fr(x2, p.Fc_l, p.Fs_l) + dl) / p.J_l,
+            x4, (np.clip(u, -p.u_max, p.u_max) - p.b_m * x4 - Ts - fr(x4, p.Fc_m, p.Fs_m) + dm) / p.J_m]
+
+
+@pytest.mark.parametrize("deadzone,sub", [(0.0, 64), (1.0, 128)])
+def test_plant_matches_solve_ivp(deadzone, sub):
+    # smooth disturbances only: a step inside a sample is a discontinuity neither integrator resolves
+    p = PlantParams(deadzone=deadzone, Fs_m=0.3, Fs_l=0.8, dl_amp=0.3, dl_freq=1.7, dm_const=0.1)
+    # tanh(ω/ω_c) with ω_c = 0.01 rad/s switches within ~2e-5 s: substeps must resolve that;
+    # the hard dead zone has a kink at |Δ| = α where RK4 is only second order, hence more substeps
+    h, n = 1e-3, 2000
+    tk = np.arange(n) * h
+    u_seq = 8.0 * np.sin(2 * np.pi * 1.3 * tk) + 3.0 * np.sign(np.sin(2 * np.pi * 0.7 * tk)) + 2.0
+
+    def body(x, k):
+        x = plant.step(x, jnp.asarray(u_seq)[k], k * h, h, sub, p)
+        return x, x
+
+    _, xs = jax.jit(lambda x0: jax.lax.scan(body, x0, jnp.arange(n)))(jnp.zeros(4))
+    xs = np.asarray(xs)
+    x = np.zeros(4)
+    err = 0.0
+    for k in range(n):
+        sol = solve_ivp(_plant_rhs_numpy, (tk[k], tk[k] + h), x, method="DOP853", rtol=1e-12, atol=1e-13,
+                        args=(u_seq[k], p))
+        x = sol.y[:, -1]
+        err = max(err, float(np.max(np.abs(x - xs[k]))))
+    assert np.max(np.abs(xs[:, 0])) > 0.05  # the load really moved through the backlash
+    assert err <= 1e-6, err
+
+
+def test_disturbance_step_and_sine():
+    d = plant.disturbance(jnp.array([0.0, 0.5, 0.75]), 0.1, 0.2, 1.0, 0.5, 0.6)
+    np.testing.assert_allclose(np.asarray(d), [0.1, 0.1 + 0.2 * np.sin(np.pi), 0.1 - 0.2 + 0.5], atol=1e-12)
+
+
+def test_backlash_values_symmetry_slope():
+    alpha, r = 0.01, 100.0
+    d = np.linspace(-0.05, 0.05, 101)
+    eq2 = d - alpha * (2.0 / (1.0 + np.exp(-r * d)) - 1.0)
+    got = np.asarray(plant.smooth_backlash(jnp.asarray(d), alpha, r))
+    np.testing.assert_allclose(got, eq2, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got, -got[::-1], atol=1e-16)
+    slope = jax.grad(lambda x: plant.smooth_backlash(x, alpha, r))(0.0)
+    assert abs(float(slope) - (1 - alpha * r / 2)) < 1e-12
+    dz = np.asarray(plant.deadzone_backlash(jnp.asarray([-0.03, -0.01, 0.0, 0.005, 0.02]), alpha))
+    np.testing.assert_allclose(dz, [-0.02, 0.0, 0.0, 0.0, 0.01], atol=1e-15)
+
+
+# ------------------------------------------------------------------------------- CTD
+
+def _run_ctd(lam, m, h=1e-3, T=3.0, w=2 * np.pi * 0.5, A=2.0):
+    t = jnp.arange(int(T / h)) * h
+    xr, xrd = A * jnp.sin(w * t), A * w * jnp.cos(w * t)
+
+    def body(s, k):
+        s = ctd.ctd_step(s, xr[k], jnp.asarray(lam), m, h)
+        return s, s
+
+    _, ss = jax.lax.scan(body, ctd.ctd_init(xr[0], xrd[0]), jnp.arange(t.size))
+    # state after step k estimates the input at sample k (one-sample hold)
+    return np.asarray(ss), np.asarray(xr), np.asarray(xrd)
+
+
+def test_ctd_tracks_sine_with_fast_parameters():
+    ss, xr, xrd = _run_ctd([15.0, 120.0, 1500.0, 800.0], 0.5)
+    late = slice(1000, None)
+    assert np.max(np.abs(ss[late, 0] - xr[late])) < 2e-3 * 2.0
+    assert np.max(np.abs(ss[late, 1] - xrd[late])) < 0.05 * 2.0 * np.pi
+    # the paper's printed λ make a slow differentiator: the same check fails badly
+    ss_p, _, _ = _run_ctd([1.5, 12.0, 15.0, 8.0], 0.5)
+    assert np.max(np.abs(ss_p[late, 1] - xrd[late])) > 0.5 * 2.0 * np.pi
+
+
+def test_spow_exact_and_finite_gradient_at_zero():
+    for d in (0.3, -2.0, 1e-3):
+        for pw in (0.5, 0.75):
+            assert abs(float(ctd.spow(d, pw)) - np.sign(d) * abs(d) ** pw) <= 1e-9 * abs(d) ** pw
+    lam = jnp.array([15.0, 120.0, 1500.0, 800.0])
+    s = jnp.array([1.0, 0.0])
+    g_state = jax.jacfwd(lambda ss: ctd.ctd_rhs(ss, 1.0, lam, 0.5))(s)  # δ = 0 exactly
+    g_m = jax.grad(lambda m: ctd.ctd_rhs(s, 1.0, lam, m).sum())(0.5)
+    g_rev = jax.grad(lambda ss: ctd.ctd_step(ss, 1.0, lam, 0.5, 1e-3).sum())(s)
+    assert np.all(np.isfinite(np.asarray(g_state))) and np.isfinite(float(g_m))
+    assert np.all(np.isfinite(np.asarray(g_rev)))
+
+
+# ------------------------------------------------------------------------------- ESN
+
+def test_esn_echo_state_property():
+    p = esn.make_esn(n=6, seed=3, rho=0.9)
+    t = np.arange(3000) * 1e-3
+    xs = jnp.asarray(np.stack([7 * np.sin(t), 7 * np.cos(t), 0.01 * np.sin(5 * t), 7 * np.cos(t)], 1))
+
+    def run(X0):
+        return jax.lax.scan(lambda X, x: (esn.esn_step(X, x, 1e-3, p),) * 2, X0, xs)[1]
+
+    a = run(jnp.full(6, 0.9))
+    b = run(jnp.full(6, -0.9))
+    assert float(jnp.max(jnp.abs(a[0] - b[0]))) > 1.0
+    assert float(jnp.max(jnp.abs(a[-1] - b[-1]))) < 1e-6
+    W = p.rho * p.W_unit
+    assert abs(np.max(np.abs(np.linalg.eigvals(W))) - 0.9) < 1e-12
+
+
+# ------------------------------------------------------------------------------- funnel
+
+def test_funnel_transform_and_recovery_bounds():
+    F = funnel.boundary(0.0, 0.12, 0.028, 1.5)
+    assert abs(float(F.F) - 0.148) < 1e-15 and abs(float(F.Fdot) + 0.18) < 1e-15
+    z, xi = funnel.transform(jnp.array([0.01, -0.1, 0.5]), 0.148, 0.1)
+    np.testing.assert_allclose(np.asarray(z)[:2], [0.01 / 0.138, -0.1 / 0.048], rtol=1e-12)
+    assert float(xi[2]) == pytest.approx(1 / (0.1 * 0.148))  # capped beyond the boundary
+    b = funnel.widen(0.0, 0.5, 0.148, 0.1, np.exp(-1e-3 / 0.2))
+    assert float(b) == pytest.approx(0.5 / 0.9 - 0.148)
+    assert float(funnel.widen(b, 0.0, 0.148, 0.1, 0.5)) == pytest.approx(float(b) * 0.5)
+    flag, depth = funnel.violation(jnp.array([0.2, -0.1]), 0.148)
+    assert flag.tolist() == [True, False] and float(depth[0]) == pytest.approx(0.052)
+
+
+# ------------------------------------------------------------------------------- references
+
+def test_reference_ramp_starts_at_rest_and_derivative_is_exact():
+    ref = references.sine(7.0, 4.0, ramp=1.0)
+    v0, d0 = references.value_and_derivative(ref, jnp.array(0.0))
+    assert float(v0) == 0.0 and float(d0) == 0.0
+    t = 2.3
+    v, d = references.value_and_derivative(ref, jnp.array(t))
+    assert float(v) == pytest.approx(7 * np.sin(2 * np.pi * t / 4), abs=1e-12)
+    assert float(d) == pytest.approx(7 * 2 * np.pi / 4 * np.cos(2 * np.pi * t / 4), abs=1e-12)
+    raw = references.sine(7.0, 4.0, ramp=0.0)
+    assert float(references.value_and_derivative(raw, jnp.array(0.0))[1]) == pytest.approx(7 * 2 * np.pi / 4)
+    for r in (references.chirp(1.0, 0.2, 2.0, 5.0), references.point_to_point([(0.5, 1.0, 3.0), (2.0, 0.5, -1.0)])):
+        tt = 0.8
+        _, dd = references.value_and_derivative(r, jnp.array(tt))
+        fd = (references.value(r, tt + 1e-6) - references.value(r, tt - 1e-6)) / 2e-6
+        assert float(dd) == pytest.approx(float(fd), rel=1e-6)
+    p2p = references.point_to_point([(0.5, 1.0, 3.0)])
+    assert float(references.value(p2p, 10.0)) == pytest.approx(3.0)
+
+
+# ------------------------------------------------------------------------------- closed loop
+
+@pytest.mark.parametrize("case", ["case1", "case2"])
+def test_default_anfc_stays_in_all_funnels(default, case):
+    ref = references.paper_case(case, default.ramp)
+    res = rollout("anfc", default.params("anfc"), default.plant, ref, default.spec, default.sim)
+    e, F = np.asarray(res.record.e), np.asarray(res.record.F)
+    assert not bool(res.diverged)
+    assert np.all(np.abs(e) < F), np.max(np.abs(e) / F, axis=0)
+    m = res.metrics
+    assert float(m["max_abs_e1_after"]) <= 0.01
+    assert float(np.max(np.abs(e[2000:, 0]))) == pytest.approx(float(m["max_abs_e1_after"]), rel=1e-12)
+    # online metrics agree with the stored trajectory
+    assert float(m["rms_e1"]) == pytest.approx(float(np.sqrt(np.mean(e[:, 0] ** 2))), rel=1e-10)
+    assert float(m["peak_abs_u"]) == pytest.approx(float(np.max(np.abs(np.asarray(res.record.u)))), rel=1e-12)
+    assert np.max(np.abs(np.asarray(res.record.u))) <= default.plant.u_max
+    # PID on the same case leaves the funnel most of the time (SPEC §7: about 80 %)
+    pid = rollout("pid", default.pid, default.plant, ref, default.spec, default.sim, jit=True)
+    assert float(pid.metrics["violation_fraction"]) > 0.5
+
+
+def test_adaptation_reduces_error_with_larger_backlash(default):
+    pl = default.plant._replace(alpha=0.03, r=2 / 0.03)
+    ref = references.paper_case("case1", default.ramp)
+    cfg = default.sim.replace(horizon=12.0)
+    P = default.params("anfc")
+    on = rollout("anfc", P, pl, ref, default.spec, cfg).metrics["max_abs_e1_after"]
+    off = rollout("anfc", P._replace(gamma=np.zeros(2)), pl, ref, default.spec, cfg).metrics["max_abs_e1_after"]
+    assert float(on) < float(off), (float(on), float(off))
+
+
+def test_paper_preset_diverges_with_finite_numbers():
+    p = presets.get("paper")
+    ref = references.paper_case("case1", p.ramp)
+    cfg = p.sim.replace(horizon=3.0)
+    for c in ("anfc", "anc"):
+        res = rollout(c, p.params(c), p.plant, ref, p.spec, cfg)
+        assert bool(res.diverged)
+        assert float(res.metrics["t_diverged"]) < 1.0
+        for leaf in jax.tree_util.tree_leaves((res.record, res.metrics)):
+            assert np.all(np.isfinite(np.asarray(leaf, dtype=float)))
+
+
+def test_jit_equals_no_jit(default):
+    ref = references.paper_case("case2", default.ramp)
+    cfg = default.sim.replace(horizon=0.3)
+    a = rollout("anfc", default.params("anfc"), default.plant, ref, default.spec, cfg, jit=True)
+    with jax.disable_jit():
+        b = rollout("anfc", default.params("anfc"), default.plant, ref, default.spec, cfg.replace(horizon=0.05),
+                    jit=False)
+    np.testing.assert_allclose(np.asarray(a.record.x)[:50], np.asarray(b.record.x), rtol=1e-12, atol=1e-14)
+
+
+def test_vmap_equals_loop(default):
+    cfg = default.sim.replace(horizon=0.5)
+    P = default.params("anfc")
+    scales = np.linspace(0.6, 1.5, 8)
+    plants = [default.plant._replace(J_l=0.2 * s, k=1000.0 / s) for s in scales]
+    params = [P._replace(k=P.k * s) for s in scales]
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: np.stack(a), *xs)  # noqa: E731
+    ref = references.paper_case("case1", default.ramp)
+    f = jax.jit(jax.vmap(lambda q, pl: rollout("anfc", q, pl, ref, default.spec, cfg, jit=False)))
+    batched = f(stack(params), stack(plants))
+    for i in range(8):
+        one = rollout("anfc", params[i], plants[i], ref, default.spec, cfg)
+        np.testing.assert_allclose(np.asarray(batched.record.x[i]), np.asarray(one.record.x), rtol=1e-11, atol=1e-13)
+        assert float(batched.metrics["max_abs_e1"][i]) == pytest.approx(float(one.metrics["max_abs_e1"]), rel=1e-11)
+    assert np.ptp(np.asarray(batched.metrics["max_abs_e1"])) > 0  # the sets really differ
+
+
+def test_gradients_match_finite_differences(default):
+    cfg = default.sim.replace(horizon=0.15)
+    P = default.params("anfc")
+    ref = references.paper_case("case1", default.ramp)
+
+    def loss(th):
+        q = P._replace(k=P.k * jnp.exp(th[:4]), lam=P.lam * jnp.exp(th[4:8])[:, None],
+                       phiinf=P.phiinf * jnp.exp(th[8:12]))
+        r = rollout("anfc", q, default.plant, ref, default.spec, cfg, jit=False)
+        return 1e4 * jnp.mean(r.record.e[:, 0] ** 2) + 1e-3 * jnp.mean(r.record.u ** 2)
+
+    th = jnp.zeros(12)
+    g = np.asarray(jax.jit(jax.grad(loss))(th))
+    lf = jax.jit(loss)
+    eps = 1e-6
+    fd = np.array([(lf(th.at[i].add(eps)) - lf(th.at[i].add(-eps))) / (2 * eps) for i in range(12)])
+    assert np.all(np.abs(g) > 1e-3)  # every gain, λ and φ∞ really moves the loss
+    np.testing.assert_allclose(g, fd, rtol=1e-4)
+
+
+# ------------------------------------------------------------------------------- bad input
+
+def _bad(d, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        presets.from_dict(d)
+
+
+@pytest.mark.parametrize("d,field", [
+    ({"plant": {"J_l": -0.2}}, "plant.J_l"),
+    ({"plant": {"J_m": 0.0}}, "plant.J_m"),
+    ({"plant": {"k": 0.0}}, "plant.k"),
+    ({"sim": {"h": 0.0}}, "sim.h"),
+    ({"sim": {"h": -1e-3}}, "sim.h"),
+    ({"plant": {"alpha": 0.01, "r": 250.0}}, "plant.r"),
+    ({"anfc": {"m": [0.5, 1.0, 0.5, 0.5]}}, "anfc.m"),
+    ({"anc": {"m": 0.0}}, "anc.m"),
+    ({"anfc": {"phiinf": [0.028, 0.0, 0.2, 20.0]}}, "anfc.phiinf"),
+    ({"plant": {"b_m": float("nan")}}, "plant.b_m"),
+    ({"anfc": {"k": [1.0, float("inf"), 1.0, 1.0]}}, "anfc.k"),
+    ({"plant": {"Jl": 0.2}}, "plant.Jl"),
+    ({"controller": {}}, "preset.controller"),
+    ({"esn": {"rho": 1.2}}, "esn.rho"),
+    ({"sim": {"gain_form": "fast"}}, "sim.gain_form"),
+])
+def test_bad_config_names_the_field(d, field):
+    _bad(d, field)
+
+
+def test_initial_error_outside_funnel_is_rejected(default):
+    from anfc_jax.rollout import check_initial_errors
+
+    with pytest.raises(ValueError, match=r"e1\(0\).*phiinf\[0\]"):
+        check_initial_errors(default.params("anfc"), references.sine(7.0, 4.0, ramp=1.0), default.sim,
+                             x0=[0.5, 0, 0.5, 0])
+    with pytest.raises(ValueError, match=r"e2\(0\)"):  # raw sine: ẋ_d(0) = 11 rad/s from rest
+        check_initial_errors(default.params("anfc"), references.sine(7.0, 4.0, ramp=0.0), default.sim)
+    e0 = check_initial_errors(default.params("anfc"), references.sine(7.0, 4.0), default.sim)
+    assert np.all(np.abs(e0) < 1e-12)
+
+
+def test_toml_round_trip(default, tmp_path):
+    for name in ("default", "paper"):
+        p = presets.get(name)
+        path = tmp_path / f"{name}.toml"
+        presets.save(p, str(path))
+        q = presets.load(str(path))
+        assert presets.to_dict(q) == presets.to_dict(p)
+        assert q.sim == p.sim and q.plant == p.plant
+    with pytest.raises(ValueError, match="not valid TOML"):
+        presets.from_toml("[plant\nJ_l = 1")
