@@ -44,6 +44,7 @@ from .rollout import rollout
 
 PAUSE_ENV = "ANFC_BATCH_PAUSE"  # seconds to sleep after each chunk (tests of kill/resume)
 DEFAULT_MAX_CHUNK = 512
+LANES = 8  # per-device batch padded to a multiple of this (SIMD width of float64 on AVX-512)
 BYTES_PER_CASE = 256 * 1024  # generous estimate for a metrics-only vmapped rollout and its inputs
 
 METRIC_COLUMNS = ("max_abs_e1", "max_abs_e1_after", "max_abs_e1_over_phiinf1", "rms_e1", "rms_e1_after",
@@ -121,12 +122,14 @@ def evaluate(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelPa
     """Metrics (host numpy arrays, leading axis B) of B runs, sharded over ``n_dev`` devices.
 
     params, plant and ref are stacked along axis 0. The batch is padded to ``pad_to`` (and to
-    a multiple of the device count) so that chunks of any length share one compiled program.
+    a multiple of LANES × the device count) so that chunks of any length share one compiled program.
     """
     n_dev = n_dev or n_devices()
     B = int(np.shape(jax.tree_util.tree_leaves(ref)[0])[0])
     size = max(B, pad_to or 0)
-    size = -(-size // n_dev) * n_dev
+    # every device gets a multiple of LANES runs: all runs take the same vectorised code path,
+    # so a run's numbers do not depend on the device count (bitwise, checked in the tests)
+    size = -(-size // (n_dev * LANES)) * n_dev * LANES
     fn, shard, repl = _sharded_metrics_fn(controller, cfg.replace(record=False), n_dev)
     args = _place(_pad_rows((params, plant, ref), size), shard)
     spec_g = _place(spec, repl)

@@ -1,0 +1,104 @@
+"""Batch engine in real subprocesses: SIGKILL + --resume gives the rows of an uninterrupted
+run; two virtual CPU devices give the same numbers as one."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from anfc_jax import batch, families, plant_draws, presets
+
+ARGS = ["compare", "--n", "12", "--chunk", "4", "--horizon", "0.4", "--seed", "3",
+        "--families", "sine,p2p,chirp", "--plants", "nominal,perturbed", "--no-figures", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    e = dict(os.environ)
+    # a persistent compilation cache shared by the subprocesses keeps this test short
+    e["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path_factory.mktemp("jaxcache"))
+    e["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    e["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
+    e.pop("XLA_FLAGS", None)
+    e.pop(batch.PAUSE_ENV, None)
+    return e
+
+
+def _cli(args, env, **kw):
+    return [sys.executable, "-m", "anfc_jax.batch_cli", *args]
+
+
+def test_sigkill_then_resume_gives_identical_rows(tmp_path, env):
+    full = str(tmp_path / "full")
+    r = subprocess.run(_cli(ARGS + ["--out", full], env), env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    reference = open(os.path.join(full, "runs.csv")).read()
+    assert reference.count("\n") == 1 + 3 * 12
+
+    part = str(tmp_path / "killed")
+    slow = dict(env, **{batch.PAUSE_ENV: "60"})  # sleeps after each chunk: the kill lands between chunks
+    proc = subprocess.Popen(_cli(ARGS + ["--out", part], slow), env=slow,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first = os.path.join(part, "parts", "chunk_000000.csv")
+    t0 = time.time()
+    while not os.path.exists(first):
+        assert proc.poll() is None, "the run ended before its first chunk"
+        assert time.time() - t0 < 240, "first chunk never appeared"
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    assert sorted(os.listdir(os.path.join(part, "parts"))) == ["chunk_000000.csv"]
+    assert not os.path.exists(os.path.join(part, "runs.csv"))
+    # what a kill during the write of chunk 1 would leave behind: a partial temporary file
+    with open(os.path.join(part, "parts", "chunk_000001.csv.tmp4242"), "w") as fh:
+        fh.write("controller,case\nanfc,4\n")
+
+    r = subprocess.run(_cli(ARGS + ["--out", part, "--resume"], env), env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "resuming: 1 of 3 chunks already done" in r.stderr
+    assert open(os.path.join(part, "runs.csv")).read() == reference
+    assert sorted(os.listdir(os.path.join(part, "parts"))) == [f"chunk_{c:06d}.csv" for c in range(3)]
+
+
+SHARD_SCRIPT = r"""
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from anfc_jax import batch, families, plant_draws, presets
+assert len(jax.devices()) == int(sys.argv[1]), jax.devices()
+p = presets.load("default")
+cfg = p.sim.replace(horizon=0.3, transient=0.1, record=False)
+idx = np.arange(5)  # odd: padded to a multiple of the device count
+refs, _ = families.generate(idx, families.FAMILIES, 1, 0.3, 1.0)
+plants, _ = plant_draws.generate(idx, plant_draws.PLANT_KINDS, p.plant, 20.0, 1, 0.3, 5)
+out = {}
+for ctl in ("anfc", "pid"):
+    m = batch.evaluate(ctl, cfg, batch.tile(p.params(ctl), 5), plant_draws.stack(plants), refs, p.spec)
+    out[ctl] = {k: np.asarray(v, float).tolist() for k, v in m.items()}
+fn, shard, _ = batch._sharded_metrics_fn("pid", cfg, batch.n_devices())
+out["mesh_devices"] = len(shard.device_set)
+print(json.dumps(out))
+"""
+
+
+def test_two_virtual_devices_match_one(env):
+    res = {}
+    for n in (1, 2):
+        e = dict(env, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        r = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(n)], env=e, capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        res[n] = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res[1]["mesh_devices"] == 1 and res[2]["mesh_devices"] == 2
+    for ctl in ("anfc", "pid"):
+        for k, v in res[1][ctl].items():
+            np.testing.assert_array_equal(np.asarray(res[2][ctl][k]), np.asarray(v), err_msg=f"{ctl}.{k}")
+        assert len(res[1][ctl]["max_abs_e1"]) == 5
+        assert len(set(res[1][ctl]["max_abs_e1"])) == 5  # five different runs, not one repeated
