@@ -25,11 +25,23 @@ def spow(d, p, eps=SPOW_EPS):
     return d * jnp.power(d * d + eps * eps, 0.5 * (p - 1.0))
 
 
+def spow_pair(d, m, eps=SPOW_EPS):
+    """(spow(d, (m+1)/2), spow(d, m)) from one log and one exp.
+
+    With q = d² + ε² and r = q^((m−1)/4): spow(d, (m+1)/2) = d·r and spow(d, m) = d·r².
+    Two general powers cost ≈ 4× as much on the CPU (pow is the dearest op in the loop).
+    """
+    r = jnp.exp((0.25 * (m - 1.0)) * jnp.log(d * d + eps * eps))
+    dr = d * r
+    return dr, dr * r
+
+
 def ctd_rhs(s, x_r, lam, m):
     delta = s[..., 0] - x_r
     l1, l2, l3, l4 = lam[..., 0], lam[..., 1], lam[..., 2], lam[..., 3]
-    dth = s[..., 1] - l1 * spow(delta, 0.5 * (m + 1.0)) - l2 * delta
-    dup = -l3 * spow(delta, m) - l4 * delta
+    p_half, p_m = spow_pair(delta, m)
+    dth = s[..., 1] - l1 * p_half - l2 * delta
+    dup = -l3 * p_m - l4 * delta
     return jnp.stack([dth, dup], axis=-1)
 
 
