@@ -103,7 +103,8 @@ def heatmap_figure(xname: str, xs, yname: str, ys, values: dict, label: str, pat
     """One heat map per controller of ``values[ctl]`` (shape (len(ys), len(xs)))."""
     plt = _plt()
     ctls = list(values)
-    fig, axes = plt.subplots(1, len(ctls), figsize=(3.6 * len(ctls) + 0.8, 3.2), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(1, len(ctls), figsize=(3.6 * len(ctls) + 0.8, 3.2), dpi=110, squeeze=False,
+                             layout="constrained")
     allv = np.concatenate([np.ravel(v) for v in values.values()])
     finite = allv[np.isfinite(allv)]
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
@@ -115,8 +116,9 @@ def heatmap_figure(xname: str, xs, yname: str, ys, values: dict, label: str, pat
         ax.set_xlabel(xname, fontsize=8)
         ax.set_ylabel(yname, fontsize=8)
         ax.set_title(ctl.upper(), fontsize=9)
+        mid = 0.5 * (vmin + vmax)
         for (yi, xi), v in np.ndenumerate(values[ctl]):
-            ax.text(xi, yi, f"{v:.2g}", ha="center", va="center", fontsize=6, color="w")
+            ax.text(xi, yi, f"{v:.2g}", ha="center", va="center", fontsize=6, color="w" if v < mid else "k")
     fig.colorbar(im, ax=axes[0].tolist(), label=label)
     io.save_figure(fig, path)
     plt.close(fig)

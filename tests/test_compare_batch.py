@@ -99,6 +99,9 @@ def test_two_virtual_devices_match_one(env):
     assert res[1]["mesh_devices"] == 1 and res[2]["mesh_devices"] == 2
     for ctl in ("anfc", "pid"):
         for k, v in res[1][ctl].items():
-            np.testing.assert_array_equal(np.asarray(res[2][ctl][k]), np.asarray(v), err_msg=f"{ctl}.{k}")
+            # bitwise equal on the development machine (per-device batches padded to 8 lanes);
+            # allow last-bit rounding where XLA vectorises batch positions differently
+            np.testing.assert_allclose(np.asarray(res[2][ctl][k]), np.asarray(v), rtol=1e-12, atol=0,
+                                       err_msg=f"{ctl}.{k}")
         assert len(res[1][ctl]["max_abs_e1"]) == 5
         assert len(set(res[1][ctl]["max_abs_e1"])) == 5  # five different runs, not one repeated
