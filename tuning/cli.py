@@ -1,0 +1,110 @@
+"""``anfc-tune``: gradient-based (optax) gain tuning of ANFC, ANC and PID.
+
+    anfc-tune --preset P --controller {anfc,anc,pid} [--params k,lam,...] --steps N
+              --batch B --out DIR [--resume]
+
+Writes DIR/tuned.toml (a complete preset for ``anfc simulate`` / ``anfc reproduce``),
+DIR/history.json, DIR/loss.png, DIR/before_after.png and DIR/checkpoint.npz. Bad input
+prints one line and exits with status 2 before anything is written.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+
+from anfc_jax import cliutil
+
+from .run import TuneConfig
+
+PROG = "anfc-tune"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own errors: one line, exit 2, via guarded
+        raise cliutil.UsageError(message)
+
+
+def _int(s):
+    try:
+        return int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+
+
+def _float(s):
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {s!r}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = TuneConfig()
+    p = _Parser(prog=PROG, description="Tune ANFC/ANC/PID parameters by gradient descent through the "
+                                       "differentiable closed loop (optax), with a CMA-ES baseline.")
+    a = p.add_argument
+    a("--preset", default=d.preset, help="preset name or TOML path (default: %(default)s)")
+    a("--controller", default=d.controller, help="anfc | anc | pid (default: %(default)s)")
+    a("--params", default=None, help="comma list of tuned parameters, e.g. k,lam,phiinf2 (default: anfc "
+                                     "k,lam,phiinf2,phiinf3,phiinf4; anc k,lam; pid kp,ki,kd)")
+    a("--bounds", default="", help="NAME=LO:HI,... bounds of tuned parameters (default: wide, see docs)")
+    a("--steps", type=_int, default=d.steps, help="optimiser steps (default: %(default)s)")
+    a("--batch", type=_int, default=d.batch, help="(reference, plant draw) pairs per step (default: %(default)s)")
+    a("--out", required=True, help="output directory")
+    a("--resume", action="store_true", help="continue from DIR/checkpoint.npz (same options required)")
+    a("--overwrite", action="store_true", help="start again in a DIR that already has a checkpoint")
+    a("--stop-after", type=_int, default=None, help="stop after this many steps in this invocation")
+    a("--horizon", type=_float, default=d.horizon, help="training horizon in s (default: %(default)s)")
+    a("--lr", type=_float, default=d.lr, help="Adam learning rate in log-units (default: %(default)s)")
+    a("--schedule", default=d.schedule, help="cosine | constant (default: %(default)s)")
+    a("--clip", type=_float, default=d.clip, help="gradient global-norm clip (default: %(default)s)")
+    a("--patience", type=_int, default=d.patience, help="early stop after N steps without improvement (0 = off)")
+    a("--seed", type=_int, default=d.seed, help="seed of the batch, plant draws and CMA-ES (default: %(default)s)")
+    a("--dtype", default=d.dtype, help="float64 | float32 (default: %(default)s)")
+    a("--init", default=d.init, help="auto | start | cascade (default: %(default)s)")
+    a("--global", dest="global_stage", default=d.global_stage, help="none | cmaes: global stage before Adam")
+    a("--global-generations", type=_int, default=d.global_generations)
+    a("--optimizer", default=d.optimizer, help="adam | cmaes (CMA-ES at the same number of rollouts)")
+    a("--popsize", type=_int, default=d.popsize, help="CMA-ES population (default: %(default)s)")
+    a("--cmaes-sigma", type=_float, default=d.cmaes_sigma, help="CMA-ES step in log-units (default: %(default)s)")
+    a("--weights", default=d.weights, help="barrier=10,track=1,effort=1e-3,smooth=1e-3,diverged=100,width=0.1")
+    a("--tracking", default=d.tracking, help="rms | iae (default: %(default)s)")
+    a("--aggregate", default=d.aggregate, help="mean | cvar | worst over the batch (default: %(default)s)")
+    a("--cvar-alpha", type=_float, default=d.cvar_alpha)
+    a("--perturb", type=_float, default=d.perturb, help="± fraction of the plant draws (default: %(default)s)")
+    a("--segment", type=_int, default=d.segment, help="two-level checkpoint segment in samples (0 = off)")
+    a("--truncate", type=_float, default=d.truncate, help="truncated-backprop window in s (0 = off)")
+    a("--checkpoint-every", type=_int, default=d.checkpoint_every)
+    a("--holdout", type=_int, default=d.holdout, help="held-out runs (default: %(default)s)")
+    a("--holdout-horizon", type=_float, default=d.holdout_horizon)
+    a("--baseline", action="store_true", help="also run CMA-ES at the same number of rollouts and report it")
+    a("--tighten", action="store_true", help="then shrink phiinf1 while held-out violations stay <= 1 %%")
+    a("--tighten-factor", type=_float, default=d.tighten_factor)
+    a("--tighten-steps", type=_int, default=d.tighten_steps)
+    a("--no-figures", action="store_true")
+    a("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _run(argv) -> int:
+    args = build_parser().parse_args(argv)
+    cliutil.enable_x64(args.dtype)
+    from .run import tune
+
+    kw = {k: v for k, v in vars(args).items()
+          if k not in ("out", "resume", "overwrite", "stop_after", "no_figures", "quiet")}
+    c = TuneConfig(figures=not args.no_figures, **kw)
+    tune(c, args.out, resume=args.resume, overwrite=args.overwrite, stop_after=args.stop_after,
+         progress=not args.quiet, log=(lambda *_: None) if args.quiet else print)
+    return 0
+
+
+def main(argv=None) -> int:
+    return cliutil.guarded(PROG, _run, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

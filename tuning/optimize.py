@@ -1,0 +1,150 @@
+"""Optimisers: optax Adam on the gradient, and the CMA-ES baseline on the same objective.
+
+Adam: ``zero_nans`` → ``clip_by_global_norm`` → ``adam(schedule)``; the schedule is
+cosine decay to 10 % of the rate over the planned steps (or constant). Early stop when the
+loss has not improved by a relative ``min_delta`` for ``patience`` steps. The state
+(step, u, optimiser state, best point, history) is a plain dict of arrays so that a
+checkpoint restores it exactly and a resumed run is bit-identical to an uninterrupted one.
+
+CMA-ES (``cmaes`` package, ask/tell, NumPy): each asked population is scored in one
+vmapped rollout over the same batch. Its budget is counted in rollouts: a generation of
+P candidates on a batch of B costs P·B rollouts, one Adam step costs B (forward and
+backward), so "the same number of rollouts" means steps = generations·P.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+
+@dataclasses.dataclass(frozen=True)
+class AdamConfig:
+    steps: int = 100
+    lr: float = 0.02  # in u units: log-units for positive parameters (≈ 2 % per step)
+    schedule: str = "cosine"  # "cosine" | "constant"
+    clip: float = 1.0  # global gradient-norm clip
+    patience: int = 40  # early stop after this many steps without improvement (0 = never)
+    min_delta: float = 1e-4  # relative improvement that counts
+
+
+def make_optimizer(c: AdamConfig) -> optax.GradientTransformation:
+    if c.schedule == "cosine":
+        lr = optax.cosine_decay_schedule(c.lr, max(c.steps, 1), alpha=0.1)
+    elif c.schedule == "constant":
+        lr = c.lr
+    else:
+        raise ValueError(f"--schedule must be cosine or constant, got {c.schedule!r}")
+    return optax.chain(optax.zero_nans(), optax.clip_by_global_norm(c.clip), optax.adam(lr))
+
+
+def init_state(u0, c: AdamConfig) -> dict:
+    opt = make_optimizer(c)
+    u0 = jnp.asarray(u0)
+    return {"step": 0, "u": u0, "opt": opt.init(u0), "best_u": u0, "best_loss": math.inf,
+            "since_best": 0, "history": [], "elapsed": 0.0, "stopped": ""}
+
+
+def state_to_arrays(s: dict) -> dict:
+    leaves = jax.tree_util.tree_leaves(s["opt"])
+    out = {"u": np.asarray(s["u"]), "best_u": np.asarray(s["best_u"])}
+    out.update({f"opt_{i}": np.asarray(l) for i, l in enumerate(leaves)})
+    return out
+
+
+def state_from_arrays(arrays: dict, meta: dict, c: AdamConfig) -> dict:
+    u = jnp.asarray(arrays["u"])
+    template = make_optimizer(c).init(u)
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    new = [jnp.asarray(arrays[f"opt_{i}"], dtype=jnp.asarray(l).dtype) for i, l in enumerate(leaves)]
+    return {"step": int(meta["step"]), "u": u, "opt": jax.tree_util.tree_unflatten(treedef, new),
+            "best_u": jnp.asarray(arrays["best_u"]), "best_loss": float(meta["best_loss"]),
+            "since_best": int(meta["since_best"]), "history": list(meta["history"]),
+            "elapsed": float(meta["elapsed"]), "stopped": str(meta.get("stopped", ""))}
+
+
+def run_adam(value_and_grad: Callable, s: dict, c: AdamConfig, stop_after: Optional[int] = None,
+             on_step: Optional[Callable] = None, checkpoint: Optional[Callable] = None,
+             checkpoint_every: int = 10) -> dict:
+    """Adam from state s until c.steps, early stop, or ``stop_after`` steps in this call.
+
+    value_and_grad(u) -> ((loss, parts), grad). The loss recorded at step i is that of the
+    point *before* update i, so the best point is always one whose loss was measured.
+    """
+    opt = make_optimizer(c)
+
+    @jax.jit
+    def update(u, opt_state, g):
+        upd, opt_state = opt.update(g, opt_state, u)
+        return optax.apply_updates(u, upd), opt_state
+
+    done_here = 0
+    t_start = time.perf_counter() - s["elapsed"]
+    while s["step"] < c.steps and not s["stopped"]:
+        if stop_after is not None and done_here >= stop_after:
+            break
+        (loss, parts), g = value_and_grad(s["u"])
+        loss = float(loss)
+        gnorm = float(jnp.sqrt(jnp.sum(jnp.where(jnp.isfinite(g), g, 0.0) ** 2)))
+        finite = bool(jnp.all(jnp.isfinite(g))) and math.isfinite(loss)
+        rec = {"step": s["step"], "loss": loss, **{k: float(v) for k, v in parts.items()},
+               "grad_norm": gnorm, "grad_finite": finite}
+        if math.isfinite(loss) and loss < s["best_loss"] * (1.0 - c.min_delta) - 1e-300:
+            s["best_loss"], s["best_u"], s["since_best"] = loss, s["u"], 0
+        elif math.isfinite(loss) and loss < s["best_loss"]:
+            s["best_loss"], s["best_u"] = loss, s["u"]
+            s["since_best"] += 1
+        else:
+            s["since_best"] += 1
+        s["u"], s["opt"] = update(s["u"], s["opt"], g)
+        s["step"] += 1
+        done_here += 1
+        s["elapsed"] = time.perf_counter() - t_start
+        rec["wall_s"] = s["elapsed"]
+        s["history"].append(rec)
+        if c.patience and s["since_best"] >= c.patience:
+            s["stopped"] = f"early stop: no improvement for {c.patience} steps"
+        if on_step:
+            on_step(rec)
+        if checkpoint and (s["step"] % checkpoint_every == 0 or s["step"] >= c.steps or s["stopped"]):
+            checkpoint(s)
+    return s
+
+
+def run_cmaes(population_value: Callable, u0: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+              sigma: float, popsize: int, generations: int, seed: int,
+              on_gen: Optional[Callable] = None) -> dict:
+    """CMA-ES over u within [lower, upper]; each population scored in one vmapped call.
+
+    Non-finite scores count as +inf-like (1e30): a NaN never looks good (SPEC §8).
+    """
+    from cmaes import CMA
+
+    lo = np.asarray(lower, float)
+    hi = np.asarray(upper, float)
+    mean = np.clip(np.asarray(u0, float), lo + 1e-9, hi - 1e-9)
+    es = CMA(mean=mean, sigma=float(sigma), bounds=np.stack([lo, hi], axis=1), seed=int(seed),
+             population_size=int(popsize))
+    best_u, best = mean.copy(), math.inf
+    hist = []
+    t0 = time.perf_counter()
+    for g in range(generations):
+        X = np.stack([es.ask() for _ in range(es.population_size)])
+        vals = np.asarray(population_value(jnp.asarray(X)), float)
+        vals = np.where(np.isfinite(vals), vals, 1e30)
+        es.tell(list(zip(X, vals)))
+        i = int(np.argmin(vals))
+        if vals[i] < best:
+            best, best_u = float(vals[i]), X[i].copy()
+        rec = {"generation": g, "best_loss": best, "gen_best": float(vals[i]),
+               "gen_median": float(np.median(vals)), "wall_s": time.perf_counter() - t0}
+        hist.append(rec)
+        if on_gen:
+            on_gen(rec)
+    return {"u": best_u, "loss": best, "history": hist}
