@@ -232,6 +232,12 @@ def prepare(out: str, kind: str, config: dict, chunk: Optional[int], n_cases: in
     """
     cfg_path = os.path.join(out, "config.json")
     fp = fingerprint(config)
+    if jax.process_count() > 1:
+        if chunk is None:
+            raise ValueError("--chunk is required when running on several processes "
+                             "(the automatic size depends on each host's free memory)")
+        if jax.process_index() != 0:  # process 0 checks and writes the folder
+            return int(chunk)
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"--out {out!r} exists and is not a directory")
     have = os.path.exists(cfg_path)
@@ -286,7 +292,8 @@ def run_study(study: Study, out: str, chunk: int, progress: bool = True,
 
     columns = ("controller", *study.meta_columns, *METRIC_COLUMNS)
     n_chunks = -(-study.n_cases // chunk)
-    for stale in glob.glob(os.path.join(out, "parts", "*.tmp*")):  # left by a killed process
+    writer = jax.process_index() == 0
+    for stale in glob.glob(os.path.join(out, "parts", "*.tmp*")) if writer else []:  # left by a killed process
         os.remove(stale)
     todo = [c for c in range(n_chunks) if not os.path.exists(_part_path(out, c))]
     nctl = len(study.controllers)
@@ -295,7 +302,6 @@ def run_study(study: Study, out: str, chunk: int, progress: bool = True,
         log(f"resuming: {n_chunks - len(todo)} of {n_chunks} chunks already done")
     phiinf1 = float(np.asarray(study.spec.phiinf)[0])
     pause = float(os.environ.get(PAUSE_ENV, "0") or 0)
-    writer = jax.process_index() == 0
     bar = tqdm(total=study.n_cases * nctl, initial=done_runs, unit="run", disable=not progress,
                file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
     for c in todo:
@@ -313,6 +319,8 @@ def run_study(study: Study, out: str, chunk: int, progress: bool = True,
         if pause:
             time.sleep(pause)
     bar.close()
+    if not writer:
+        return []  # other processes of a multi-host run only compute their shards
     return merge(out, study.controllers, columns, n_chunks)
 
 
@@ -322,8 +330,7 @@ def merge(out: str, controllers: Sequence[str], columns: Sequence[str], n_chunks
         rows.extend(read_csv(_part_path(out, c)))
     order = {c: i for i, c in enumerate(controllers)}
     rows.sort(key=lambda r: (order[r["controller"]], r["case"]))
-    if jax.process_index() == 0:
-        io.write_text(os.path.join(out, "runs.csv"), rows_to_csv(rows, columns))
+    io.write_text(os.path.join(out, "runs.csv"), rows_to_csv(rows, columns))
     return rows
 
 

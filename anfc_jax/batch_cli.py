@@ -79,6 +79,12 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr)
 
 
+def _not_writer() -> bool:
+    """True on processes other than 0 of a multi-host run (only process 0 writes)."""
+    import jax
+    return jax.process_index() != 0
+
+
 def _device_line() -> str:
     import jax
     d = jax.devices()
@@ -105,6 +111,8 @@ def cmd_compare(args) -> int:
     t0 = time.time()
     rows = batch.run_study(compare.study(r), args.out, chunk, progress=not args.no_progress, log=_log)
     t_runs = time.time() - t0
+    if _not_writer():
+        return 0
     summary = compare.write_outputs(r, rows, args.out, worst_k=args.worst, figures=not args.no_figures)
     _write_timing(args.out, t_runs, time.time() - t0, chunk)
     print(compare.markdown_table(summary))
@@ -136,6 +144,8 @@ def cmd_sweep(args) -> int:
     t0 = time.time()
     rows = batch.run_study(sweep.study(r), args.out, chunk, progress=not args.no_progress, log=_log)
     t_runs = time.time() - t0
+    if _not_writer():
+        return 0
     summary = sweep.write_outputs(r, rows, args.out, figures=not args.no_figures)
     _write_timing(args.out, t_runs, time.time() - t0, chunk)
     print(sweep.markdown_table(r, summary))
