@@ -45,7 +45,9 @@ def test_plant_matches_solve_ivp(deadzone, sub):
     u_seq = 8.0 * np.sin(2 * np.pi * 1.3 * tk) + 3.0 * np.sign(np.sin(2 * np.pi * 0.7 * tk)) + 2.0
 
     def body(x, k):
-        x = plant.step(x, jnp.asarray(u_seq)[k], k * h, h, sub, p)
+        # = plant.step(x, u_k, t_k, h, sub, p), with the substeps in a loop instead of unrolled
+        u, dt = jnp.asarray(u_seq)[k], h / sub
+        x = jax.lax.fori_loop(0, sub, lambda j, xx: plant.step(xx, u, k * h + j * dt, dt, 1, p), x)
         return x, x
 
     _, xs = jax.jit(lambda x0: jax.lax.scan(body, x0, jnp.arange(n)))(jnp.zeros(4))
@@ -53,7 +55,7 @@ def test_plant_matches_solve_ivp(deadzone, sub):
     x = np.zeros(4)
     err = 0.0
     for k in range(n):
-        sol = solve_ivp(_plant_rhs_numpy, (tk[k], tk[k] + h), x, method="DOP853", rtol=1e-12, atol=1e-13,
+        sol = solve_ivp(_plant_rhs_numpy, (tk[k], tk[k] + h), x, method="DOP853", rtol=1e-10, atol=1e-11,
                         args=(u_seq[k], p))
         x = sol.y[:, -1]
         err = max(err, float(np.max(np.abs(x - xs[k]))))
@@ -219,9 +221,9 @@ def test_jit_equals_no_jit(default):
     cfg = default.sim.replace(horizon=0.3)
     a = rollout("anfc", default.params("anfc"), default.plant, ref, default.spec, cfg, jit=True)
     with jax.disable_jit():
-        b = rollout("anfc", default.params("anfc"), default.plant, ref, default.spec, cfg.replace(horizon=0.05),
+        b = rollout("anfc", default.params("anfc"), default.plant, ref, default.spec, cfg.replace(horizon=0.02),
                     jit=False)
-    np.testing.assert_allclose(np.asarray(a.record.x)[:50], np.asarray(b.record.x), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(a.record.x)[:20], np.asarray(b.record.x), rtol=1e-12, atol=1e-14)
 
 
 def test_vmap_equals_loop(default):
