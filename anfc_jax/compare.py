@@ -231,7 +231,7 @@ def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3,
     if figures:
         phiinf1 = float(r.spec.phiinf[0])
         compare_plots.cdf_figure(rows, CONTROLLERS, phiinf1, float(r.spec.phi0[0]),
-                                 os.path.join(out, "cdf_max_e1.png"))
+                                 os.path.join(out, "cdf_max_e1.png"), transient=r.sims["anfc"].transient)
         compare_plots.violation_figure(by_family, by_plant, os.path.join(out, "violation_rate.png"))
         traces = {}
         for ctl in CONTROLLERS:

@@ -18,28 +18,39 @@ def _plt():
     return plt
 
 
-def cdf_figure(rows: Sequence[dict], controllers: Sequence[str], phiinf1: float, phi01: float, path: str):
-    """Empirical CDF of max|e1|/φ∞1 per controller (log x), with F1(0)/φ∞1 and 1 marked."""
+def cdf_figure(rows: Sequence[dict], controllers: Sequence[str], phiinf1: float, phi01: float, path: str,
+               transient: float | None = None):
+    """Empirical CDF of max|e1|/φ∞1 per controller (log x): over the whole run and, in a
+    second panel, after the transient (the start-up peak and the steady accuracy differ)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.0, 3.8), dpi=110)
-    for ctl in controllers:
-        v = np.sort([float(r["max_abs_e1"]) / phiinf1 for r in rows if r["controller"] == ctl])
-        if v.size == 0:
-            continue
-        ndiv = sum(int(r["diverged"]) for r in rows if r["controller"] == ctl)
-        y = np.arange(1, v.size + 1) / v.size
-        ax.step(np.maximum(v, 1e-6), y, where="post", color=COLORS.get(ctl), lw=1.6,
-                label=f"{ctl.upper()} (n={v.size}, diverged {ndiv})")
-    ax.axvline(1.0, color="k", ls="--", lw=0.8)
-    ax.axvline((phi01 + phiinf1) / phiinf1, color="k", ls=":", lw=0.8)
-    ax.text(1.0, 0.02, " φ∞1", fontsize=8)
-    ax.text((phi01 + phiinf1) / phiinf1, 0.1, " F1(0)", fontsize=8)
-    ax.set_xscale("log")
-    ax.set_xlabel("max|e1| / φ∞1 over the run")
-    ax.set_ylabel("fraction of runs")
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="upper left")
+    panels = [("max_abs_e1", "whole run")]
+    if transient is not None:
+        panels.append(("max_abs_e1_after", f"after t = {transient:g} s"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), dpi=100, squeeze=False,
+                             sharey=True)
+    for ax, (key, title) in zip(axes[0], panels):
+        for ctl in controllers:
+            sel = [r for r in rows if r["controller"] == ctl]
+            v = np.sort([float(r[key]) / phiinf1 for r in sel])
+            if v.size == 0:
+                continue
+            ndiv = sum(int(r["diverged"]) for r in sel)
+            viol = np.mean([int(r["violated"]) for r in sel])
+            y = np.arange(1, v.size + 1) / v.size
+            ax.step(np.maximum(v, 1e-6), y, where="post", color=COLORS.get(ctl), lw=1.6,
+                    label=f"{ctl.upper()}: violated {viol:.1%}, diverged {ndiv}")
+        ax.axvline(1.0, color="k", ls="--", lw=0.8)
+        ax.axvline((phi01 + phiinf1) / phiinf1, color="k", ls=":", lw=0.8)
+        ax.text(1.0, 0.02, " φ∞1", fontsize=8)
+        ax.text((phi01 + phiinf1) / phiinf1, 0.1, " F1(0)", fontsize=8)
+        ax.set_xscale("log")
+        from matplotlib.ticker import NullFormatter
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel(f"max|e1| / φ∞1 ({title})")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="upper left")
+    axes[0, 0].set_ylabel(f"fraction of runs (n = {sum(1 for r in rows if r['controller'] == controllers[0])} each)")
     fig.tight_layout()
     io.save_figure(fig, path)
     plt.close(fig)

@@ -98,7 +98,13 @@ def _peaks(ref: RefParams, ts):
     return jnp.max(jnp.abs(jax.vmap(d1)(ts))), jnp.max(jnp.abs(jax.vmap(d2)(ts)))
 
 
-_batched_peaks = jax.jit(jax.vmap(_peaks, in_axes=(0, None)))
+PEAK_BLOCK = 16  # references per vectorised block of the peak search (bounds its memory)
+
+
+@jax.jit
+def _batched_peaks(refs, ts):
+    # lax.map over blocks: memory ~ PEAK_BLOCK × len(ts) instead of the whole batch × len(ts)
+    return jax.lax.map(lambda r: _peaks(r, ts), refs, batch_size=PEAK_BLOCK)
 
 
 def peaks(refs: RefParams, horizon: float):

@@ -450,5 +450,5 @@ def write_outputs(r: Resolved, rows, out: str, figures: bool = True) -> list:
             compare_plots.line_figure(names[0], r.points[order, 0], {c: v[order] for c, v in vals.items()},
                                       label, os.path.join(out, "sweep.png"))
         compare_plots.cdf_figure(rows, sw.controllers, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
-                                 os.path.join(out, "cdf_max_e1.png"))
+                                 os.path.join(out, "cdf_max_e1.png"), transient=r.sims["anfc"].transient)
     return summary
