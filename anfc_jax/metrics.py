@@ -13,6 +13,7 @@ class Acc(NamedTuple):
     sum_e1sq: jnp.ndarray
     sum_e1sq_after: jnp.ndarray
     sum_abs_e1: jnp.ndarray
+    sum_abs_e1_after: jnp.ndarray
     max_abs_e1: jnp.ndarray
     max_abs_e1_after: jnp.ndarray
     viol: jnp.ndarray  # (4,) samples with |e_i| >= F_i
@@ -25,7 +26,7 @@ class Acc(NamedTuple):
 
 def acc_init(dtype) -> Acc:
     z = jnp.zeros((), dtype)
-    return Acc(z, z, z, z, z, z, z, jnp.zeros((4,), dtype), jnp.zeros((4,), dtype), z, z, z,
+    return Acc(z, z, z, z, z, z, z, z, jnp.zeros((4,), dtype), jnp.zeros((4,), dtype), z, z, z,
                jnp.array(jnp.inf, dtype))
 
 
@@ -40,6 +41,7 @@ def acc_update(a: Acc, t, after, e, viol, depth, u, diverged, h) -> Acc:
         sum_e1sq=a.sum_e1sq + e1 * e1,
         sum_e1sq_after=a.sum_e1sq_after + af * e1 * e1,
         sum_abs_e1=a.sum_abs_e1 + h * ae,
+        sum_abs_e1_after=a.sum_abs_e1_after + h * af * ae,
         max_abs_e1=jnp.maximum(a.max_abs_e1, ae),
         max_abs_e1_after=jnp.maximum(a.max_abs_e1_after, af * ae),
         viol=a.viol + viol.astype(e1.dtype),
@@ -60,6 +62,7 @@ def acc_finish(a: Acc, diverged) -> dict:
         "rms_e1": jnp.sqrt(a.sum_e1sq / a.n),
         "rms_e1_after": jnp.sqrt(a.sum_e1sq_after / n_after),
         "iae_e1": a.sum_abs_e1,
+        "iae_e1_after": a.sum_abs_e1_after,
         "violation_fraction": a.viol[..., 0] / a.n,
         "violation_fraction_per_surface": a.viol / a.n[..., None],
         "max_violation_depth": a.max_depth[..., 0],

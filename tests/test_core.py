@@ -187,6 +187,8 @@ def test_default_anfc_stays_in_all_funnels(default, case):
     assert float(np.max(np.abs(e[2000:, 0]))) == pytest.approx(float(m["max_abs_e1_after"]), rel=1e-12)
     # online metrics agree with the stored trajectory
     assert float(m["rms_e1"]) == pytest.approx(float(np.sqrt(np.mean(e[:, 0] ** 2))), rel=1e-10)
+    assert float(m["rms_e1_after"]) == pytest.approx(float(np.sqrt(np.mean(e[2000:, 0] ** 2))), rel=1e-10)
+    assert float(m["iae_e1_after"]) == pytest.approx(1e-3 * float(np.sum(np.abs(e[2000:, 0]))), rel=1e-10)
     assert float(m["peak_abs_u"]) == pytest.approx(float(np.max(np.abs(np.asarray(res.record.u)))), rel=1e-12)
     assert np.max(np.abs(np.asarray(res.record.u))) <= default.plant.u_max
     # PID on the same case leaves the funnel most of the time (SPEC §7: about 80 %)
