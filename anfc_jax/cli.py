@@ -43,6 +43,7 @@ def _summary(m: dict, controller: str, transient: float) -> dict:
         "diverged": m["diverged"],
         "max_abs_e1": m["max_abs_e1"],
         "iae_e1": m["iae_e1"],
+        "iae_e1_after": m["iae_e1_after"],
         "tv_u": m["tv_u"],
         "t_diverged": m["t_diverged"],
     }
