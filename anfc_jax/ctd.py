@@ -36,18 +36,24 @@ def spow_pair(d, m, eps=SPOW_EPS):
     return dr, dr * r
 
 
-def ctd_rhs(s, x_r, lam, m):
-    delta = s[..., 0] - x_r
+def ctd_rhs_pair(s, x_r, lam, m):
+    """(ϑ̇, υ̇) for a state given as a pair (ϑ, υ) (component-wise, see plant.dynamics_components)."""
+    th, up = s
+    delta = th - x_r
     l1, l2, l3, l4 = lam[..., 0], lam[..., 1], lam[..., 2], lam[..., 3]
     p_half, p_m = spow_pair(delta, m)
-    dth = s[..., 1] - l1 * p_half - l2 * delta
-    dup = -l3 * p_m - l4 * delta
-    return jnp.stack([dth, dup], axis=-1)
+    return up - l1 * p_half - l2 * delta, -l3 * p_m - l4 * delta
+
+
+def ctd_rhs(s, x_r, lam, m):
+    return jnp.stack(ctd_rhs_pair((s[..., 0], s[..., 1]), x_r, lam, m), axis=-1)
 
 
 def ctd_step(s, x_r, lam, m, h, substeps=1):
     """Advance CTD state(s) s = [ϑ, υ] over h with x_r held."""
-    return rk4(lambda ss, _t: ctd_rhs(ss, x_r, lam, m), s, 0.0, h / substeps, substeps)
+    th, up = rk4(lambda ss, _t: ctd_rhs_pair(ss, x_r, lam, m), (s[..., 0], s[..., 1]), 0.0,
+                 h / substeps, substeps)
+    return jnp.stack([th, up], axis=-1)
 
 
 def ctd_init(x_r0, xdot_r0=0.0):

@@ -5,6 +5,7 @@ State x = [θl, θ̇l, θm, θ̇m]. The motor torque u is held constant over a c
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from .params import PlantParams
@@ -37,17 +38,53 @@ def disturbance(t, const, amp, freq, step, t_step):
     return const + amp * jnp.sin(2.0 * jnp.pi * freq * t) + step * (t >= t_step)
 
 
-def dynamics(x, u, t, p: PlantParams):
-    """ẋ for applied (already saturated) motor torque u."""
-    x1, x2, x3, x4 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+def dynamics_components(x, u, t, p: PlantParams, dist=None):
+    """ẋ as a tuple (ẋ1, ẋ2, ẋ3, ẋ4) for a state given as a tuple (x1, x2, x3, x4).
+
+    Component-wise so that, under vmap, every operation acts on one contiguous batch
+    array: a stacked (..., 4) state mixes four different expressions along its minor axis,
+    which the CPU backend cannot vectorise (about 3× slower). ``dist`` = (d_l, d_m) at t,
+    if already evaluated (see ``disturbances``).
+    """
+    x1, x2, x3, x4 = x
     Ts = shaft_torque(x3 - x1, p)
-    d_l = disturbance(t, p.dl_const, p.dl_amp, p.dl_freq, p.dl_step, p.dl_t_step)
-    d_m = disturbance(t, p.dm_const, p.dm_amp, p.dm_freq, p.dm_step, p.dm_t_step)
+    d_l, d_m = disturbances_at(t, p) if dist is None else dist
     Tfl = friction(x2, p.Fc_l, p.Fs_l, p.omega_s, p.omega_c)
     Tfm = friction(x4, p.Fc_m, p.Fs_m, p.omega_s, p.omega_c)
     dx2 = (-p.b_l * x2 + Ts - Tfl + d_l) / p.J_l
     dx4 = (u - p.b_m * x4 - Ts - Tfm + d_m) / p.J_m
-    return jnp.stack([x2, dx2, x4, dx4], axis=-1)
+    return (x2, dx2, x4, dx4)
+
+
+def disturbances_at(t, p: PlantParams):
+    """(d_l(t), d_m(t)), N·m."""
+    return (disturbance(t, p.dl_const, p.dl_amp, p.dl_freq, p.dl_step, p.dl_t_step),
+            disturbance(t, p.dm_const, p.dm_amp, p.dm_freq, p.dm_step, p.dm_t_step))
+
+
+def disturbances(t, h, substeps, p: PlantParams):
+    """Disturbances at every RK4 stage time of ``step`` over [t, t+h] (a list, 4·substeps long).
+
+    Evaluated apart from the state so a caller can compute them ahead (they depend on t
+    only): inside a vmapped loop XLA would otherwise recompute the sines for every run.
+    """
+    dt = h / substeps
+    out = []
+    for _ in range(substeps):
+        mid = disturbances_at(t + 0.5 * dt, p)
+        out += [disturbances_at(t, p), mid, mid, disturbances_at(t + dt, p)]
+        t = t + dt
+    return out
+
+
+def unstack(x):
+    """(..., n) array -> tuple of n arrays (...)."""
+    return tuple(x[..., i] for i in range(x.shape[-1]))
+
+
+def dynamics(x, u, t, p: PlantParams):
+    """ẋ for applied (already saturated) motor torque u."""
+    return jnp.stack(dynamics_components(unstack(x), u, t, p), axis=-1)
 
 
 def saturate(u, p: PlantParams):
@@ -55,17 +92,28 @@ def saturate(u, p: PlantParams):
 
 
 def rk4(f, x, t, dt, n):
-    """n classical RK4 steps of size dt of ẋ = f(x, t), unrolled (n is static)."""
+    """n classical RK4 steps of size dt of ẋ = f(x, t), unrolled (n is static); x any pytree."""
+    tm = jax.tree_util.tree_map
     for _ in range(n):
         k1 = f(x, t)
-        k2 = f(x + 0.5 * dt * k1, t + 0.5 * dt)
-        k3 = f(x + 0.5 * dt * k2, t + 0.5 * dt)
-        k4 = f(x + dt * k3, t + dt)
-        x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        k2 = f(tm(lambda a, b: a + 0.5 * dt * b, x, k1), t + 0.5 * dt)
+        k3 = f(tm(lambda a, b: a + 0.5 * dt * b, x, k2), t + 0.5 * dt)
+        k4 = f(tm(lambda a, b: a + dt * b, x, k3), t + dt)
+        x = tm(lambda a, b1, b2, b3, b4: a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
+               x, k1, k2, k3, k4)
         t = t + dt
     return x
 
 
-def step(x, u, t, h, substeps, p: PlantParams):
-    """Advance the plant over one control sample [t, t+h] with u held (ZOH)."""
-    return rk4(lambda xx, tt: dynamics(xx, u, tt, p), x, t, h / substeps, substeps)
+def step(x, u, t, h, substeps, p: PlantParams, dist=None):
+    """Advance the plant over one control sample [t, t+h] with u held (ZOH).
+
+    dist: the output of ``disturbances(t, h, substeps, p)``, if computed ahead.
+    """
+    if dist is None:
+        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p), unstack(x), t, h / substeps, substeps)
+    else:
+        stage = iter(dist)  # rk4 calls f in stage order
+        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p, next(stage)), unstack(x), t,
+                 h / substeps, substeps)
+    return jnp.stack(xs, axis=-1)

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import funnel, metrics, plant as plant_mod, references
-from .controllers import Controller, Measurement, dsc_initial_errors, get_controller
+from .controllers import Controller, DSCState, Measurement, dsc_initial_errors, get_controller
 from .params import FunnelParams, PlantParams, SimConfig
 
 
@@ -52,29 +52,105 @@ def _finite_tree(tree):
     return functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(l)) for l in leaves])
 
 
+# The scan carries the state component-wise ("structure of arrays"): the plant state as four
+# scalars, the CTDs as (ϑ, υ), the funnel widening as four scalars. Under vmap each is then
+# one contiguous batch array, and the stack/unstack around the public step functions cancel
+# in XLA (slice of concatenate), so the CPU backend vectorises every operation over the batch.
+
+def _split_state(cs):
+    if isinstance(cs, DSCState):
+        return cs._replace(ctd=(cs.ctd[..., 0], cs.ctd[..., 1]), beta=plant_mod.unstack(cs.beta))
+    return cs
+
+
+def _join_state(cs):
+    if isinstance(cs, DSCState):
+        return cs._replace(ctd=jnp.stack(cs.ctd, axis=-1), beta=jnp.stack(cs.beta, axis=-1))
+    return cs
+
+
+class _RefC(NamedTuple):
+    """A reference split into per-component scalars, with its loop-invariant factors."""
+
+    amp: tuple  # N_SINES × rad
+    w: tuple  # N_SINES × rad/s, 2π·f
+    phase: tuple  # N_SINES × rad
+    chirp_amp: Any
+    chirp_f0: Any
+    chirp_k: Any  # Hz/s, (f1 − f0)/(2 T_c)
+    move_t0: tuple
+    move_dur: tuple
+    move_dx: tuple
+    offset: Any
+    ramp: Any
+
+
+def _ref_split(ref) -> _RefC:
+    split = lambda a: tuple(a[..., j] for j in range(a.shape[-1]))
+    return _RefC(split(ref.amp), split(2.0 * jnp.pi * ref.freq), split(ref.phase), ref.chirp_amp,
+                 ref.chirp_f0, (ref.chirp_f1 - ref.chirp_f0) / (2.0 * ref.chirp_T),
+                 split(ref.move_t0), split(ref.move_dur), split(ref.move_dx), ref.offset, ref.ramp)
+
+
+def _ref_value_and_derivative(r: _RefC, t):
+    """``references.value_and_derivative`` (the same formula, derivative written out by hand),
+    term by term: a sum over the padded sine/move axis is a reduction the CPU backend does
+    not vectorise over the batch (≈ 3× slower)."""
+    osc = dosc = moves = dmoves = 0.0
+    for amp, w, ph in zip(r.amp, r.w, r.phase):
+        arg = w * t + ph
+        osc = osc + amp * jnp.sin(arg)
+        dosc = dosc + amp * (jnp.cos(arg) * w)
+    two_pi = 2.0 * jnp.pi
+    kt = r.chirp_k * t
+    arg = two_pi * (r.chirp_f0 * t + kt * t)
+    osc = osc + r.chirp_amp * jnp.sin(arg)
+    dosc = dosc + r.chirp_amp * (jnp.cos(arg) * (two_pi * (r.chirp_f0 + (kt + kt))))
+    for t0, dur, dx in zip(r.move_t0, r.move_dur, r.move_dx):
+        u = (t - t0) / dur
+        sm = jnp.clip(u, 0.0, 1.0)
+        inside = (u > 0.0) & (u < 1.0)
+        moves = moves + dx * (sm * sm * sm * (10.0 + sm * (-15.0 + 6.0 * sm)))
+        dmoves = dmoves + dx * jnp.where(inside, 30.0 * (sm * sm) * ((1.0 - sm) * (1.0 - sm)) / dur, 0.0)
+    T_r = r.ramp
+    safe = jnp.where(T_r > 0, T_r, 1.0)
+    on = t < T_r
+    x = jnp.pi * t / safe
+    ramp = jnp.where(on, 0.5 * (1.0 - jnp.cos(x)), 1.0)
+    dramp = jnp.where(on, 0.5 * (jnp.sin(x) * (jnp.pi / safe)), 0.0)
+    return r.offset + ramp * osc + moves, dramp * osc + ramp * dosc + dmoves
+
+
 def _scan_rollout(controller: Controller, cfg: SimConfig, params, plant: PlantParams, ref,
                   spec: FunnelParams, x0):
     dtype = jnp.result_type(x0)
     h = cfg.h
     n = cfg.n_steps
     t0 = jnp.zeros((), dtype)
-    xd0, xdd0 = references.value_and_derivative(ref, t0)
+    ref_c = _ref_split(ref)
+    xd0, xdd0 = _ref_value_and_derivative(ref_c, t0)
     cstate0 = controller.init(params, Measurement(t0, x0, xd0, xdd0, plant.u_max), cfg)
-    carry0 = (x0, cstate0, metrics.acc_init(dtype), jnp.zeros((), bool))
+    carry0 = (plant_mod.unstack(x0), _split_state(cstate0), metrics.acc_init(dtype), jnp.zeros((), bool),
+              (xd0, xdd0), plant_mod.disturbances(t0, h, cfg.substeps, plant))
 
     def body(carry, k):
-        x, cs, acc, div = carry
+        # x_d(t_k) and the plant disturbances over [t_k, t_k+1] arrive in the carry, computed
+        # by the previous sample: a carried value is materialised once, where a value computed
+        # here is copied by XLA into every fusion that reads it (the sines once per run)
+        xs, css, acc, div, (xd, xd_dot), dist = carry
+        x, cs = jnp.stack(xs, axis=-1), _join_state(css)
         t = k.astype(dtype) * h
-        xd, xd_dot = references.value_and_derivative(ref, t)
         meas = Measurement(t, x, xd, xd_dot, plant.u_max)
         cs_new, u_cmd, info = controller.step(params, cs, meas, cfg)
         u = plant_mod.saturate(u_cmd, plant)
-        x_new = plant_mod.step(x, u, t, h, cfg.substeps, plant)
-        ok = (_finite_tree((x_new, cs_new, u_cmd)) & jnp.all(jnp.abs(x_new) < cfg.div_bound)
-              & (jnp.abs(x[0] - xd) < cfg.div_error))
+        xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist))
+        css_new = _split_state(cs_new)
+        ok = functools.reduce(jnp.logical_and, [jnp.abs(v) < cfg.div_bound for v in xs_new],
+                              _finite_tree((xs_new, css_new, u_cmd)) & (jnp.abs(xs[0] - xd) < cfg.div_error))
         div_new = div | ~ok
-        x_next = jnp.where(div_new, x, x_new)
-        cs_next = jax.tree_util.tree_map(lambda a, b: jnp.where(div_new, a, b), cs, cs_new)
+        freeze = lambda a, b: jnp.where(div_new, a, b)
+        xs_next = jax.tree_util.tree_map(freeze, xs, xs_new)
+        css_next = jax.tree_util.tree_map(freeze, css, css_new)
         # a frozen (diverged) loop reports its last good values, never NaN or inf
         e = jnp.where(jnp.isfinite(info.e), info.e, 0.0)
         u_rec = jnp.where(jnp.isfinite(u), u, 0.0)
@@ -85,12 +161,14 @@ def _scan_rollout(controller: Controller, cfg: SimConfig, params, plant: PlantPa
         if cfg.record:
             u_cmd_rec = jnp.where(jnp.isfinite(u_cmd), u_cmd, 0.0)
             out = Record(t, x, xd, xd_dot, u_rec, u_cmd_rec, e, F, viol, info.wnorm, div)
-        return (x_next, cs_next, acc, div_new), out
+        t_next = (k + 1).astype(dtype) * h
+        ahead = (_ref_value_and_derivative(ref_c, t_next), plant_mod.disturbances(t_next, h, cfg.substeps, plant))
+        return (xs_next, css_next, acc, div_new, *ahead), out
 
     if cfg.remat:
         body = jax.checkpoint(body)
-    (x_fin, _, acc, div), rec = jax.lax.scan(body, carry0, jnp.arange(n), unroll=cfg.unroll)
-    return Result(rec, metrics.acc_finish(acc, div), div, x_fin)
+    (x_fin, _, acc, div, _, _), rec = jax.lax.scan(body, carry0, jnp.arange(n), unroll=cfg.unroll)
+    return Result(rec, metrics.acc_finish(acc, div), div, jnp.stack(x_fin, axis=-1))
 
 
 @functools.lru_cache(maxsize=64)
