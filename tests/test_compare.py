@@ -171,3 +171,22 @@ def test_resume_of_finished_run_recomputes_nothing(small_run, capsys):
     assert rc == 0
     assert "3 of 3 chunks already done" in capsys.readouterr().err
     assert open(os.path.join(small_run, "runs.csv")).read() == before
+
+
+def test_real_anfc_cli_and_cases_independent_of_n(small_run, tmp_path, capsys):
+    """`anfc compare` through the main CLI; a case's row does not depend on N."""
+    from anfc_jax import cli
+
+    out = str(tmp_path / "n3")
+    rc = cli.main(["compare", "--n", "3", "--horizon", str(H), "--chunk", "4", "--seed", "5", "--no-figures",
+                   "--no-progress", "--out", out])
+    assert rc == 0
+    small = batch.read_csv(os.path.join(out, "runs.csv"))
+    big = {(r["controller"], r["case"]): r for r in batch.read_csv(os.path.join(small_run, "runs.csv"))}
+    assert len(small) == 9
+    for r in small:
+        assert r == big[(r["controller"], r["case"])]
+    capsys.readouterr()
+    assert cli.main(["compare", "--n", "-4", "--out", str(tmp_path / "bad")]) == 2
+    assert "--n must be an integer > 0" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "bad")
