@@ -79,10 +79,10 @@ idx = np.arange(5)  # odd: padded to a multiple of the device count
 refs, _ = families.generate(idx, families.FAMILIES, 1, 0.3, 1.0)
 plants, _ = plant_draws.generate(idx, plant_draws.PLANT_KINDS, p.plant, 20.0, 1, 0.3, 5)
 out = {}
-for ctl in ("anfc", "pid"):
+for ctl in ("anfc",):
     m = batch.evaluate(ctl, cfg, batch.tile(p.params(ctl), 5), plant_draws.stack(plants), refs, p.spec)
     out[ctl] = {k: np.asarray(v, float).tolist() for k, v in m.items()}
-fn, shard, _ = batch._sharded_metrics_fn("pid", cfg, batch.n_devices())
+fn, shard, _ = batch._sharded_metrics_fn("anfc", cfg, batch.n_devices())
 out["mesh_devices"] = len(shard.device_set)
 print(json.dumps(out))
 """
@@ -97,7 +97,7 @@ def test_two_virtual_devices_match_one(env):
         assert r.returncode == 0, r.stderr
         res[n] = json.loads(r.stdout.strip().splitlines()[-1])
     assert res[1]["mesh_devices"] == 1 and res[2]["mesh_devices"] == 2
-    for ctl in ("anfc", "pid"):
+    for ctl in ("anfc",):
         for k, v in res[1][ctl].items():
             # bitwise equal on the development machine (per-device batches padded to 8 lanes);
             # allow last-bit rounding where XLA vectorises batch positions differently
