@@ -134,6 +134,30 @@ def test_gradient_matches_central_finite_differences():
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5)
 
 
+def test_two_level_checkpointing_gives_the_same_gradient():
+    s, obj, u = _objective()
+    (L, _), g = obj.value_and_grad(u)
+    seg = run.make_objective(s.__class__(s.cfg.replace(segment=70), s.preset, s.space, s.lc, s.adam),
+                             obj.base, s.preset.sim.gain_form, obj.plants, obj.refs, obj.spec, obj.phiinf_start)
+    assert seg.static.segment == 70  # 4 segments of 70 samples and a tail of 20
+    (L2, _), g2 = seg.value_and_grad(u)
+    assert float(L2) == pytest.approx(float(L), rel=1e-13)
+    np.testing.assert_allclose(np.asarray(g2), np.asarray(g), rtol=1e-10)
+
+
+def test_cmaes_runner_minimises_and_treats_nan_as_bad():
+    target = np.array([0.5, -1.0, 2.0])
+
+    def pop(U):
+        U = np.asarray(U)
+        v = np.sum((U - target) ** 2, axis=1)
+        return np.where(U[:, 0] > 1.5, np.nan, v)  # NaN region must never look good
+
+    r = optimize.run_cmaes(pop, np.zeros(3), -5 * np.ones(3), 5 * np.ones(3), 1.0, 8, 60, seed=1)
+    assert r["loss"] < 1e-4 and np.all(np.abs(r["u"] - target) < 1e-2)
+    assert len(r["history"]) == 60
+
+
 def test_a_few_adam_steps_lower_the_loss():
     s, obj, u = _objective()
     c = optimize.AdamConfig(steps=6, lr=0.05, patience=0)
