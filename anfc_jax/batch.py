@@ -231,7 +231,9 @@ def prepare(out: str, kind: str, config: dict, chunk: Optional[int], n_cases: in
     configuration differs. Both raise ValueError and leave the folder untouched.
     """
     cfg_path = os.path.join(out, "config.json")
+    config = {**config, "metric_columns": list(METRIC_COLUMNS)}
     fp = fingerprint(config)
+    code = code_hash()
     if jax.process_count() > 1:
         if chunk is None:
             raise ValueError("--chunk is required when running on several processes "
@@ -257,13 +259,26 @@ def prepare(out: str, kind: str, config: dict, chunk: Optional[int], n_cases: in
         if chunk is not None and chunk != old["chunk"]:
             raise ValueError(f"--resume: --chunk {chunk} differs from the stored chunk size "
                              f"{old['chunk']} of {out!r}; leave --chunk out to continue")
+        if old.get("code") != code:
+            print(f"warning: --resume: the simulator source changed since {out!r} was started; "
+                  f"the remaining chunks use the new code", file=sys.stderr)
         return int(old["chunk"])
     if chunk is None:
         chunk = auto_chunk(n_cases, n_devices())
     os.makedirs(os.path.join(out, "parts"), exist_ok=True)
-    io.write_json(cfg_path, {"kind": kind, "fingerprint": fp, "chunk": int(chunk), "n_cases": n_cases,
+    io.write_json(cfg_path, {"kind": kind, "fingerprint": fp, "code": code, "chunk": int(chunk), "n_cases": n_cases,
                              "config": json.loads(json.dumps(config, default=_json_default))})
     return int(chunk)
+
+
+def code_hash() -> str:
+    """SHA-256 of the package's Python sources (recorded; a changed hash on --resume warns)."""
+    h = hashlib.sha256()
+    root = os.path.dirname(os.path.abspath(__file__))
+    for path in sorted(glob.glob(os.path.join(root, "*.py"))):
+        with open(path, "rb") as fh:
+            h.update(os.path.basename(path).encode() + b"\0" + fh.read())
+    return h.hexdigest()
 
 
 def _first_difference(a, b, path="") -> str:
