@@ -79,13 +79,13 @@ def _law(p: DSCParams, ups, Phi, W, beta, meas: Measurement, cfg: SimConfig, fun
     a1 = ups[0] + v1
     e2 = x2 - a1
     v2, g2 = surface(1, e2)
-    a2 = x1 + (mdl.J_l / mdl.k) * (v2 + ups[1] - W[0] @ Phi) + (mdl.b_l / mdl.k) * x2
+    a2 = x1 + (mdl.J_l / mdl.k) * (v2 + ups[1] - esn.dot(W[0], Phi)) + (mdl.b_l / mdl.k) * x2
     e3 = x3 - a2
     v3, _ = surface(2, e3)
     a3 = ups[2] + v3
     e4 = x4 - a3
     v4, g4 = surface(3, e4)
-    u = mdl.J_m * (v4 + ups[3] - W[1] @ Phi) + mdl.b_m * x4 + mdl.k * (x3 - x1)
+    u = mdl.J_m * (v4 + ups[3] - esn.dot(W[1], Phi)) + mdl.b_m * x4 + mdl.k * (x3 - x1)
     return _Law(u, jnp.stack([e1, e2, e3, e4]), jnp.stack([meas.xd, a1, a2, a3]), g2, g4,
                 jnp.stack(betas))
 

@@ -29,6 +29,33 @@ def make_esn(n: int = 6, seed: int = 0, rho: float = 0.9, input_gain: float = 1.
                      input_scale=np.asarray(input_scale, dtype=float), C=float(C), leak=float(leak))
 
 
+UNROLL_MAX_N = 16  # products with at most this many terms are written out (see matvec)
+
+
+def matvec(A, v):
+    """A @ v for A (n, m), v (m,). For m <= UNROLL_MAX_N as a written-out sum of m terms:
+    under vmap a tiny batched matrix product is a library call that costs several times
+    the arithmetic on the CPU, whereas the written-out sum fuses with its neighbours."""
+    m = A.shape[-1]
+    if m > UNROLL_MAX_N:
+        return A @ v
+    out = A[..., :, 0] * v[..., 0, None]
+    for j in range(1, m):
+        out = out + A[..., :, j] * v[..., j, None]
+    return out
+
+
+def dot(a, b):
+    """a · b over the last axis (written out for short vectors, as in matvec)."""
+    m = a.shape[-1]
+    if m > UNROLL_MAX_N:
+        return jnp.sum(a * b, axis=-1)
+    out = a[..., 0] * b[..., 0]
+    for j in range(1, m):
+        out = out + a[..., j] * b[..., j]
+    return out
+
+
 def esn_input(x, p: ESNParams):
     s = jnp.stack([x[..., 0], x[..., 1], x[..., 2] - x[..., 0], x[..., 3]], axis=-1)
     return s * p.input_scale
@@ -38,5 +65,5 @@ def esn_step(X, x, h, p: ESNParams):
     """One Euler step of the reservoir state X (N,) driven by plant state x (4,)."""
     W = jax.lax.stop_gradient(p.W_unit)
     W_in = jax.lax.stop_gradient(p.W_in_unit)
-    pre = p.input_gain * (W_in @ esn_input(x, p)) + p.rho * (W @ X)
+    pre = p.input_gain * matvec(W_in, esn_input(x, p)) + p.rho * matvec(W, X)
     return X + h * p.C * (-p.leak * X + jnp.tanh(pre))

@@ -59,13 +59,14 @@ def _finite_tree(tree):
 
 def _split_state(cs):
     if isinstance(cs, DSCState):
-        return cs._replace(ctd=(cs.ctd[..., 0], cs.ctd[..., 1]), beta=plant_mod.unstack(cs.beta))
+        return cs._replace(ctd=(cs.ctd[..., 0], cs.ctd[..., 1]), W=(cs.W[0], cs.W[1]),
+                           beta=plant_mod.unstack(cs.beta))
     return cs
 
 
 def _join_state(cs):
     if isinstance(cs, DSCState):
-        return cs._replace(ctd=jnp.stack(cs.ctd, axis=-1), beta=jnp.stack(cs.beta, axis=-1))
+        return cs._replace(ctd=jnp.stack(cs.ctd, axis=-1), W=jnp.stack(cs.W), beta=jnp.stack(cs.beta, axis=-1))
     return cs
 
 
