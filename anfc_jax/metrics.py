@@ -31,23 +31,27 @@ def acc_init(dtype) -> Acc:
 
 
 def acc_update(a: Acc, t, after, e, viol, depth, u, diverged, h) -> Acc:
+    """Add sample t. Once ``diverged``, the e- and u-statistics stop (the frozen plant against a
+    moving reference says nothing more) and every later sample counts as a violation."""
     e1 = e[0]
     ae = jnp.abs(e1)
-    af = after.astype(e1.dtype)
+    live = ~diverged
+    lf = live.astype(e1.dtype)
+    af = after.astype(e1.dtype) * lf
     first = a.n == 0
     return Acc(
         n=a.n + 1,
-        n_after=a.n_after + af,
-        sum_e1sq=a.sum_e1sq + e1 * e1,
+        n_after=a.n_after + after.astype(e1.dtype),
+        sum_e1sq=a.sum_e1sq + lf * e1 * e1,
         sum_e1sq_after=a.sum_e1sq_after + af * e1 * e1,
-        sum_abs_e1=a.sum_abs_e1 + h * ae,
+        sum_abs_e1=a.sum_abs_e1 + h * lf * ae,
         sum_abs_e1_after=a.sum_abs_e1_after + h * af * ae,
-        max_abs_e1=jnp.maximum(a.max_abs_e1, ae),
+        max_abs_e1=jnp.maximum(a.max_abs_e1, lf * ae),
         max_abs_e1_after=jnp.maximum(a.max_abs_e1_after, af * ae),
-        viol=a.viol + viol.astype(e1.dtype),
-        max_depth=jnp.maximum(a.max_depth, depth),
-        peak_u=jnp.maximum(a.peak_u, jnp.abs(u)),
-        tv_u=a.tv_u + jnp.where(first, 0.0, jnp.abs(u - a.u_prev)),
+        viol=a.viol + jnp.where(live, viol.astype(e1.dtype), 1.0),
+        max_depth=jnp.maximum(a.max_depth, lf * depth),
+        peak_u=jnp.maximum(a.peak_u, lf * jnp.abs(u)),
+        tv_u=a.tv_u + jnp.where(first | diverged, 0.0, jnp.abs(u - a.u_prev)),
         u_prev=u,
         t_div=jnp.where(diverged & ~jnp.isfinite(a.t_div), t, a.t_div),
     )

@@ -213,7 +213,13 @@ def test_paper_preset_diverges_with_finite_numbers():
     for c in ("anfc", "anc"):
         res = rollout(c, p.params(c), p.plant, ref, p.spec, cfg)
         assert bool(res.diverged)
-        assert float(res.metrics["t_diverged"]) < 1.0
+        td = float(res.metrics["t_diverged"])
+        assert td < 1.0
+        # error statistics stop at divergence (|e1| < div_error = 1 rad until then) and every
+        # later sample counts as a violation
+        assert float(res.metrics["max_abs_e1"]) < cfg.div_error
+        assert float(res.metrics["violation_fraction"]) >= (cfg.horizon - td) / cfg.horizon
+        assert np.all(np.asarray(res.metrics["violation_fraction_per_surface"]) >= (cfg.horizon - td) / cfg.horizon)
         for leaf in jax.tree_util.tree_leaves((res.record, res.metrics)):
             assert np.all(np.isfinite(np.asarray(leaf, dtype=float)))
 
