@@ -201,6 +201,7 @@ def simulate(p, plant, ref, spec, n_steps, h=1e-3, substeps=2, ctd_substeps=1, f
     viol = np.zeros((B, 4), dtype)
     max_depth = np.zeros((B, 4), dtype)
     peak_u = np.zeros(B, dtype)
+    t_div = np.full(B, np.inf, dtype)
     traj, u_rec, e_rec = ([], [], []) if record else (None, None, None)
     u_max = plant.u_max
     for k in range(n_steps):
@@ -245,6 +246,7 @@ def simulate(p, plant, ref, spec, n_steps, h=1e-3, substeps=2, ctd_substeps=1, f
         viol += over >= 0.0
         max_depth = np.maximum(max_depth, np.maximum(over, 0.0))
         peak_u = np.maximum(peak_u, np.abs(u))
+        t_div = np.where(div_new & ~np.isfinite(t_div), t, t_div)
         div = div_new
         if record:
             u_rec.append(u)
@@ -253,7 +255,8 @@ def simulate(p, plant, ref, spec, n_steps, h=1e-3, substeps=2, ctd_substeps=1, f
                "rms_e1": np.sqrt(s_e1sq / n_steps),
                "rms_e1_after": np.sqrt(s_e1sq_after / np.maximum(n_after, 1.0)),
                "violation_fraction_per_surface": viol / n_steps,
-               "max_violation_depth_per_surface": max_depth, "peak_abs_u": peak_u, "diverged": div}
+               "max_violation_depth_per_surface": max_depth, "peak_abs_u": peak_u, "diverged": div,
+               "t_diverged": t_div}
     if record:
         return Out(x, metrics, np.stack(traj), np.stack(u_rec), np.stack(e_rec))
     return Out(x, metrics, None, None, None)

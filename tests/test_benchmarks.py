@@ -1,0 +1,48 @@
+"""The NumPy reference of benchmarks/ agrees with the JAX rollout (an independent check of both)."""
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+
+import numpy_ref as nr  # noqa: E402
+
+from anfc_jax import presets, references  # noqa: E402
+from anfc_jax.rollout import batch_rollout  # noqa: E402
+
+
+@pytest.mark.parametrize("controller", ["anfc", "anc"])
+def test_numpy_reference_agrees_with_jax(controller):
+    p = presets.get("default")
+    sim = p.sim.replace(horizon=0.3)
+    refs = references.stack([references.paper_case("case1", p.ramp), references.paper_case("case2", p.ramp),
+                             references.make_ref([2.0, 1.0], [1.5, 0.7], [0.3, 1.0], chirp=(0.5, 0.2, 2.0, 3.0),
+                                                 moves=[(0.05, 0.2, 0.4)], offset=0.1, ramp=0.25)])
+    params = p.params(controller)
+    r = batch_rollout(controller, sim, params, p.plant, refs, p.spec, axes=(None, None, 0, None))
+    o = nr.simulate(nr.to_numpy(params), nr.to_numpy(p.plant), nr.to_numpy(refs), nr.to_numpy(p.spec), sim.n_steps,
+                    h=sim.h, substeps=sim.substeps, funnel_on=controller == "anfc", gain_form=sim.gain_form,
+                    transient=sim.transient, record=True)
+    xj = np.moveaxis(np.asarray(r.record.x), 1, 0)
+    assert np.max(np.abs(xj - o.traj)) <= 1e-9
+    assert np.max(np.abs(np.asarray(r.x_final) - o.x)) <= 1e-9
+    assert np.max(np.abs(np.moveaxis(np.asarray(r.record.e), 1, 0) - o.e)) <= 1e-9
+    for k in ("max_abs_e1", "rms_e1", "peak_abs_u"):
+        np.testing.assert_allclose(np.asarray(r.metrics[k]), o.metrics[k], rtol=1e-9)
+    assert not np.any(o.metrics["diverged"])
+
+
+def test_numpy_reference_freezes_a_diverged_run_like_jax():
+    """Raw sine from rest with the paper's printed gains (|e1| > 1 rad near 0.35 s): both flag it at the same sample."""
+    p = presets.get("paper")
+    sim = p.sim.replace(horizon=0.5)
+    refs = references.stack([references.paper_case("case1", 0.0)])
+    params = p.params("anfc")
+    r = batch_rollout("anfc", sim, params, p.plant, refs, p.spec, axes=(None, None, 0, None))
+    o = nr.simulate(nr.to_numpy(params), nr.to_numpy(p.plant), nr.to_numpy(refs), nr.to_numpy(p.spec), sim.n_steps,
+                    h=sim.h, substeps=sim.substeps, gain_form=sim.gain_form, transient=sim.transient)
+    assert bool(np.asarray(r.diverged)[0]) and bool(o.metrics["diverged"][0])
+    assert float(np.asarray(r.metrics["t_diverged"])[0]) == pytest.approx(float(o.metrics["t_diverged"][0]), abs=1e-12)
+    assert np.all(np.isfinite(o.x))
