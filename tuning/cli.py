@@ -58,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     a("--overwrite", action="store_true", help="start again in a DIR that already has a checkpoint")
     a("--stop-after", type=_int, default=None, help="stop after this many steps in this invocation")
     a("--horizon", type=_float, default=d.horizon, help="training horizon in s (default: %(default)s)")
-    a("--lr", type=_float, default=d.lr, help="Adam learning rate in log-units (default: %(default)s)")
+    a("--lr", type=_float, default=None, help="Adam learning rate in log-units (default: anfc 0.02, anc 0.05, "
+                                             "pid 0.1)")
     a("--schedule", default=d.schedule, help="cosine | constant (default: %(default)s)")
     a("--clip", type=_float, default=d.clip, help="gradient global-norm clip (default: %(default)s)")
     a("--patience", type=_int, default=d.patience, help="early stop after N steps without improvement (0 = off)")

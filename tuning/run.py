@@ -46,7 +46,7 @@ class TuneConfig:
     steps: int = 150
     batch: int = 8
     horizon: float = 4.0  # s, training horizon
-    lr: float = 0.02
+    lr: Optional[float] = None  # None: DEFAULT_LR[controller]
     schedule: str = "cosine"
     clip: float = 1.0
     patience: int = 40
@@ -79,6 +79,10 @@ class TuneConfig:
         return dataclasses.replace(self, **kw)
 
 
+# Adam rate in log-units per controller, measured (docs/tuning.md): ANFC's stiff cascade
+# needs small relative steps (0.05 left the funnels on held-out runs); PID needs large moves.
+DEFAULT_LR = {"anfc": 0.02, "anc": 0.05, "pid": 0.1}
+
 REPORT_ONLY = ("checkpoint_every", "holdout", "holdout_horizon", "baseline", "tighten", "tighten_factor",
                "tighten_steps", "figures")
 
@@ -100,8 +104,11 @@ def validate(c: TuneConfig) -> Setup:
         v = getattr(c, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 1, got {v!r}")
+    if c.controller not in ("anfc", "anc", "pid"):
+        raise ValueError(f"--controller must be one of ['anc', 'anfc', 'pid'], got {c.controller!r}")
+    lr = DEFAULT_LR[c.controller] if c.lr is None else c.lr
     for name in ("horizon", "lr", "clip", "holdout_horizon", "cmaes_sigma"):
-        v = getattr(c, name)
+        v = lr if name == "lr" else getattr(c, name)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"--{name.replace('_', '-')} must be a finite number > 0, got {v!r}")
     if not 0 <= c.perturb < 1:
@@ -122,8 +129,6 @@ def validate(c: TuneConfig) -> Setup:
         raise ValueError("--segment, --patience, --global-generations and --tighten-steps must be >= 0")
     if c.truncate < 0:
         raise ValueError(f"--truncate must be >= 0 s, got {c.truncate!r}")
-    if c.controller not in ("anfc", "anc", "pid"):
-        raise ValueError(f"--controller must be one of ['anc', 'anfc', 'pid'], got {c.controller!r}")
     if c.init == "cascade" and c.controller == "pid":
         raise ValueError("--init cascade is defined for anfc and anc; use --init start for pid")
     pre = presets.load(c.preset)
@@ -138,7 +143,7 @@ def validate(c: TuneConfig) -> Setup:
     lc = lc.replace(tracking=c.tracking, aggregate=c.aggregate, cvar_alpha=float(c.cvar_alpha), surfaces=surfaces)
     if c.init == "start":
         sp.encode(pre.params(c.controller))  # the start point must lie inside the bounds
-    adam = optimize.AdamConfig(steps=c.steps, lr=float(c.lr), schedule=c.schedule, clip=float(c.clip),
+    adam = optimize.AdamConfig(steps=c.steps, lr=float(lr), schedule=c.schedule, clip=float(c.clip),
                                patience=c.patience)
     return Setup(c, pre, sp, lc, adam)
 
@@ -147,6 +152,7 @@ def fingerprint(s: Setup) -> dict:
     d = {k: v for k, v in dataclasses.asdict(s.cfg).items() if k not in REPORT_ONLY}
     d["preset"] = json.loads(json.dumps(presets.to_dict(s.preset), default=float))
     d["params"] = s.space.names
+    d["lr"] = s.adam.lr
     return d
 
 
