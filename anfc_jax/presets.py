@@ -121,10 +121,15 @@ def _paper() -> Preset:
 
 
 def _default() -> Preset:
-    phi0 = tuple(p * 0.12 / 0.028 for p in _PHI_INF)
+    # F1 is the paper's tracking funnel; the inner funnels F2..F4 are constant (φ0 = 0). SPEC §7
+    # widened them like F1 (φ0 = 4.3·φ∞), which divides the derived-form gain k/F by ~5 just when
+    # the plant breaks away from stiction and crosses the backlash gap: the load is then kicked
+    # (max|e1| ≈ 0.095 rad at t ≈ 0.1 s, torque saturated). Constant inner funnels remove that
+    # (≈ 0.024 rad, no saturation) and leave the steady state unchanged (docs/derivation.md §8).
+    phi0 = (0.12, 0.0, 0.0, 0.0)
     return Preset(
         name="default",
-        description="A working set (SPEC §7): derived gain form, per-surface funnels, fast CTDs",
+        description="A working set (SPEC §7, constant inner funnels): derived gain form, fast CTDs",
         sim=SimConfig(gain_form="derived"),
         plant=PlantParams(),
         anfc=DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM,
