@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from anfc_jax import presets, references
+from anfc_jax import presets
 from tuning import cascade, cli, loss as loss_mod, optimize, problem, run, space as space_mod
 
 _rollout = sys.modules["anfc_jax.rollout"]

@@ -27,7 +27,6 @@ import numpy as np
 
 from anfc_jax import io, presets, references
 from anfc_jax.params import FunnelParams, PIDParams
-from anfc_jax.presets import DSCSpec
 
 from . import cascade, optimize, problem, space as space_mod
 from .loss import LossConfig, parse_weights
