@@ -47,6 +47,9 @@ def _summary(m: dict, controller: str, transient: float) -> dict:
         "tv_u": m["tv_u"],
         "t_diverged": m["t_diverged"],
     }
+    if m["diverged"] and m["t_diverged"] is not None and m["t_diverged"] <= transient:
+        # no live sample after the transient: statistics there are undefined, not 0
+        out[f"max_abs_e1_after_{transient:g}s"] = out["iae_e1_after"] = None
     if controller == "anfc":
         out["violation_fraction_per_surface"] = m["violation_fraction_per_surface"]
         out["max_violation_depth_per_surface"] = m["max_violation_depth_per_surface"]

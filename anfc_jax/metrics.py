@@ -9,7 +9,8 @@ import numpy as np
 
 class Acc(NamedTuple):
     n: jnp.ndarray  # samples seen
-    n_after: jnp.ndarray  # samples at t >= transient
+    n_live: jnp.ndarray  # samples before divergence
+    n_after: jnp.ndarray  # samples before divergence at t >= transient
     sum_e1sq: jnp.ndarray
     sum_e1sq_after: jnp.ndarray
     sum_abs_e1: jnp.ndarray
@@ -26,7 +27,7 @@ class Acc(NamedTuple):
 
 def acc_init(dtype) -> Acc:
     z = jnp.zeros((), dtype)
-    return Acc(z, z, z, z, z, z, z, z, jnp.zeros((4,), dtype), jnp.zeros((4,), dtype), z, z, z,
+    return Acc(z, z, z, z, z, z, z, z, z, jnp.zeros((4,), dtype), jnp.zeros((4,), dtype), z, z, z,
                jnp.array(jnp.inf, dtype))
 
 
@@ -41,7 +42,8 @@ def acc_update(a: Acc, t, after, e, viol, depth, u, diverged, h) -> Acc:
     first = a.n == 0
     return Acc(
         n=a.n + 1,
-        n_after=a.n_after + after.astype(e1.dtype),
+        n_live=a.n_live + lf,
+        n_after=a.n_after + af,
         sum_e1sq=a.sum_e1sq + lf * e1 * e1,
         sum_e1sq_after=a.sum_e1sq_after + af * e1 * e1,
         sum_abs_e1=a.sum_abs_e1 + h * lf * ae,
@@ -63,7 +65,7 @@ def acc_finish(a: Acc, diverged) -> dict:
     return {
         "max_abs_e1": a.max_abs_e1,
         "max_abs_e1_after": a.max_abs_e1_after,
-        "rms_e1": jnp.sqrt(a.sum_e1sq / a.n),
+        "rms_e1": jnp.sqrt(a.sum_e1sq / jnp.maximum(a.n_live, 1.0)),
         "rms_e1_after": jnp.sqrt(a.sum_e1sq_after / n_after),
         "iae_e1": a.sum_abs_e1,
         "iae_e1_after": a.sum_abs_e1_after,
