@@ -193,6 +193,7 @@ def simulate(p, plant, ref, spec, n_steps, h=1e-3, substeps=2, ctd_substeps=1, f
     th, up, beta = alphas.copy(), ups.copy(), beta0
     div = np.zeros(B, bool)
     # online metrics (same definitions as anfc_jax.metrics)
+    n_live = np.zeros(B, dtype)
     n_after = np.zeros(B, dtype)
     s_e1sq = np.zeros(B, dtype)
     s_e1sq_after = np.zeros(B, dtype)
@@ -236,23 +237,28 @@ def simulate(p, plant, ref, spec, n_steps, h=1e-3, substeps=2, ctd_substeps=1, f
         u = np.where(np.isfinite(u), u, 0.0)
         F = spec.phi0 * np.exp(-spec.a * t) + spec.phiinf
         over = np.abs(e) - F
-        after = dtype(t >= transient)
+        # statistics stop once diverged (the sample that diverges included); later samples count
+        # as violations (anfc_jax.metrics)
+        live = ~div_new
+        lf = live.astype(dtype)
+        after = dtype(t >= transient) * lf
         ae = np.abs(e[:, 0])
+        n_live += lf
         n_after += after
-        s_e1sq += e[:, 0] * e[:, 0]
+        s_e1sq += lf * e[:, 0] * e[:, 0]
         s_e1sq_after += after * e[:, 0] * e[:, 0]
-        max_e1 = np.maximum(max_e1, ae)
+        max_e1 = np.maximum(max_e1, lf * ae)
         max_e1_after = np.maximum(max_e1_after, after * ae)
-        viol += over >= 0.0
-        max_depth = np.maximum(max_depth, np.maximum(over, 0.0))
-        peak_u = np.maximum(peak_u, np.abs(u))
+        viol += np.where(live[:, None], over >= 0.0, 1.0)
+        max_depth = np.maximum(max_depth, lf[:, None] * np.maximum(over, 0.0))
+        peak_u = np.maximum(peak_u, lf * np.abs(u))
         t_div = np.where(div_new & ~np.isfinite(t_div), t, t_div)
         div = div_new
         if record:
             u_rec.append(u)
             e_rec.append(e)
     metrics = {"max_abs_e1": max_e1, "max_abs_e1_after": max_e1_after,
-               "rms_e1": np.sqrt(s_e1sq / n_steps),
+               "rms_e1": np.sqrt(s_e1sq / np.maximum(n_live, 1.0)),
                "rms_e1_after": np.sqrt(s_e1sq_after / np.maximum(n_after, 1.0)),
                "violation_fraction_per_surface": viol / n_steps,
                "max_violation_depth_per_surface": max_depth, "peak_abs_u": peak_u, "diverged": div,

@@ -30,18 +30,22 @@ sys.path.insert(0, ROOT)
 SECTIONS = ("check", "forward", "numpy", "grad", "reservoir", "devices")
 
 FULL = {
-    "forward": {"controllers": ["anfc", "anc", "pid"], "batches": [1, 16, 256, 4096, 16384], "steps": 10_000,
-                "dtypes": ["float32", "float64"]},
-    "numpy": {"batches": [1, 16, 256, 4096, 16384], "steps": 500, "loop_runs": 2, "loop_steps": 500,
+    # forward: a list of runs, each (dtype, controllers, batches); T = 10,000 steps everywhere
+    "forward": {"runs": [{"dtype": "float32", "controllers": ["anfc", "anc", "pid"], "batches": [1, 16, 256, 4096, 16384]},
+                         {"dtype": "float64", "controllers": ["anfc"], "batches": [1, 16, 256, 4096, 16384]},
+                         {"dtype": "float64", "controllers": ["anc", "pid"], "batches": [1, 256, 4096]}],
+                "steps": 10_000},
+    # NumPy: per-step cost does not depend on T, so fewer steps are timed (the records say how many)
+    "numpy": {"batches": [1, 16, 256, 4096, 16384], "steps": 300, "loop_runs": 2, "loop_steps": 500,
               "dtypes": ["float64", "float32"]},
     "grad": {"batch": 256, "steps": [1000, 3000, 10_000], "dtype": "float64", "mem_limit_gb": 6.0},
-    "reservoir": {"sizes": [6, 32, 128], "batches": [256, 4096], "steps": 10_000, "dtype": "float32"},
-    "devices": {"batches": [256, 4096, 16384], "steps": 10_000, "dtype": "float32", "counts": [1, 2]},
+    "reservoir": {"sizes": [6, 32, 128], "batches": [256], "steps": 10_000, "dtype": "float32"},
+    "devices": {"batches": [256, 4096], "steps": 10_000, "dtype": "float32", "counts": [1, 2]},
     "check": {"horizon": 1.0, "tol": 1e-9},
 }
 QUICK = {
-    "forward": {"controllers": ["anfc", "pid"], "batches": [1, 4096], "steps": 1000,
-                "dtypes": ["float32", "float64"]},
+    "forward": {"runs": [{"dtype": "float32", "controllers": ["anfc", "pid"], "batches": [1, 4096]},
+                         {"dtype": "float64", "controllers": ["anfc"], "batches": [1, 4096]}], "steps": 1000},
     "numpy": {"batches": [1, 4096], "steps": 100, "loop_runs": 1, "loop_steps": 200, "dtypes": ["float64"]},
     "grad": {"batch": 256, "steps": [1000], "dtype": "float64", "mem_limit_gb": 6.0},
     "reservoir": {"sizes": [32, 128], "batches": [256], "steps": 1000, "dtype": "float32"},
@@ -110,9 +114,12 @@ def worker_forward(cfg, dtype):
     _setup(dtype)
     from anfc_jax import presets
     preset = presets.get("default")
-    for controller in cfg["controllers"]:
-        for B in cfg["batches"]:
-            emit(_time_forward(preset, controller, B, cfg["steps"], dtype, _repeats(B, cfg["steps"]), "forward"))
+    for run in cfg["runs"]:
+        if run["dtype"] != dtype:
+            continue
+        for controller in run["controllers"]:
+            for B in run["batches"]:
+                emit(_time_forward(preset, controller, B, cfg["steps"], dtype, _repeats(B, cfg["steps"]), "forward"))
 
 
 def worker_reservoir(cfg, dtype):
@@ -298,7 +305,7 @@ def run_all(conf, only):
         c = conf[section]
         log(f"[{section}]")
         if section == "forward":
-            for dtype in c["dtypes"]:
+            for dtype in dict.fromkeys(r["dtype"] for r in c["runs"]):
                 recs += _spawn("forward", c, dtype)
         elif section == "numpy":
             for dtype in c["dtypes"]:

@@ -29,9 +29,12 @@ def test_numpy_reference_agrees_with_jax(controller):
     assert np.max(np.abs(xj - o.traj)) <= 1e-9
     assert np.max(np.abs(np.asarray(r.x_final) - o.x)) <= 1e-9
     assert np.max(np.abs(np.moveaxis(np.asarray(r.record.e), 1, 0) - o.e)) <= 1e-9
-    for k in ("max_abs_e1", "rms_e1", "peak_abs_u"):
+    for k in ("max_abs_e1", "rms_e1", "peak_abs_u", "violation_fraction_per_surface"):
         np.testing.assert_allclose(np.asarray(r.metrics[k]), o.metrics[k], rtol=1e-9)
-    assert not np.any(o.metrics["diverged"])
+    # the paper cases track; the third (offset start, fast chirp) loses the reference at 0.274 s
+    np.testing.assert_array_equal(np.asarray(r.diverged), o.metrics["diverged"])
+    np.testing.assert_allclose(np.asarray(r.metrics["t_diverged"]), o.metrics["t_diverged"], atol=1e-12)
+    assert not np.any(o.metrics["diverged"][:2])
 
 
 def test_numpy_reference_freezes_a_diverged_run_like_jax():
