@@ -37,6 +37,7 @@ def test_space_roundtrip_and_bounds():
     sp = space_mod.make_space("anfc", "k,lam2,m1,phiinf3,gamma", {"k": (0.1, 1e6), "m1": (0.1, 0.9)})
     assert sp.size == 4 + 4 + 1 + 1 + 2
     p = pre.params("anfc")
+    p = p._replace(phi0=np.array([0.12, 8.6, 0.86, 86.0]))  # widening inner funnels (tie below)
     u = sp.encode(p)
     np.testing.assert_allclose(np.asarray(sp.decode(u)), sp.values(p), rtol=1e-12)
     # far outside in u: values stay strictly inside the bounds, gradient is not cut to 0 inside
@@ -83,6 +84,10 @@ def test_cascade_reproduces_the_working_set_on_the_default_model():
     np.testing.assert_allclose(p.phiinf, [0.028, 2.0, 0.2, 20.0], rtol=1e-12)
     np.testing.assert_allclose(p.k, 3 * np.array([20, 60, 150, 400.0]) * p.phiinf, rtol=1e-12)
     np.testing.assert_allclose(p.lam[2], [15, 120, 1500, 800], rtol=1e-12)
+    np.testing.assert_allclose(p.phi0, [0.12, 0, 0, 0])  # constant inner funnels, F1 = spec
+    d = presets.get("default").params("anfc")  # ... which is the default preset's ANFC set
+    for f in ("k", "lam", "phi0", "phiinf", "a"):
+        np.testing.assert_allclose(getattr(p, f), getattr(d, f), rtol=1e-12)
     soft = pre.model._replace(k=250.0)  # half the resonance -> half the bandwidths, λ3, λ4 / 4
     p2 = cascade.cascade_params(pre.replace(model=soft), "anfc")
     np.testing.assert_allclose(cascade.bandwidths(soft, 1e-3), [10, 30, 75, 200], rtol=1e-12)
@@ -209,7 +214,8 @@ def test_resume_equals_uninterrupted(tmp_path):
         assert os.path.getsize(os.path.join(b, f)) > 0
     tuned = presets.load(os.path.join(b, "tuned.toml"))  # a complete preset the simulator accepts
     assert tuned.anfc.k[0] == pytest.approx(ha["tuned"]["k1"], rel=1e-12)
-    assert tuned.anfc.phi0[1] / tuned.anfc.phiinf[1] == pytest.approx(0.12 / 0.028, rel=1e-12)
+    assert tuned.anfc.phiinf[1] == pytest.approx(ha["tuned"]["phiinf2"], rel=1e-12)
+    assert tuned.anfc.phi0[1] == presets.get("default").anfc.phi0[1]  # ratio tie: constant F2 stays constant
     assert ha["tuned"]["k1"] != pytest.approx(presets.get("default").anfc.k[0], rel=1e-3)  # it moved
 
     # a different configuration on --resume: one message naming the field, exit 2, nothing overwritten
