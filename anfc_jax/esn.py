@@ -33,27 +33,45 @@ UNROLL_MAX_N = 16  # products with at most this many terms are written out (see 
 
 
 def matvec(A, v):
-    """A @ v for A (n, m), v (m,). For m <= UNROLL_MAX_N as a written-out sum of m terms:
-    under vmap a tiny batched matrix product is a library call that costs several times
-    the arithmetic on the CPU, whereas the written-out sum fuses with its neighbours."""
-    m = A.shape[-1]
-    if m > UNROLL_MAX_N:
-        return A @ v
-    out = A[..., :, 0] * v[..., 0, None]
-    for j in range(1, m):
-        out = out + A[..., :, j] * v[..., j, None]
-    return out
+    """A @ v for A (n, m), v (m,). For m <= UNROLL_MAX_N the value is a written-out sum of m
+    terms: under vmap a tiny batched matrix product is a library call that costs more than
+    the arithmetic, whereas the written-out sum fuses with its neighbours (≈ 10 % of the
+    forward loop at batch 4096). Derivatives go through ``@``: the transpose of the
+    written-out form is a pad per term, far slower in reverse mode."""
+    return _matvec_small(A, v) if A.shape[-1] <= UNROLL_MAX_N else A @ v
 
 
 def dot(a, b):
     """a · b over the last axis (written out for short vectors, as in matvec)."""
-    m = a.shape[-1]
-    if m > UNROLL_MAX_N:
-        return jnp.sum(a * b, axis=-1)
+    return _dot_small(a, b) if a.shape[-1] <= UNROLL_MAX_N else jnp.sum(a * b, axis=-1)
+
+
+@jax.custom_jvp
+def _matvec_small(A, v):
+    out = A[..., :, 0] * v[..., 0, None]
+    for j in range(1, A.shape[-1]):
+        out = out + A[..., :, j] * v[..., j, None]
+    return out
+
+
+@_matvec_small.defjvp
+def _matvec_small_jvp(primals, tangents):
+    (A, v), (dA, dv) = primals, tangents
+    return _matvec_small(A, v), jnp.matmul(dA, v[..., None])[..., 0] + jnp.matmul(A, dv[..., None])[..., 0]
+
+
+@jax.custom_jvp
+def _dot_small(a, b):
     out = a[..., 0] * b[..., 0]
-    for j in range(1, m):
+    for j in range(1, a.shape[-1]):
         out = out + a[..., j] * b[..., j]
     return out
+
+
+@_dot_small.defjvp
+def _dot_small_jvp(primals, tangents):
+    (a, b), (da, db) = primals, tangents
+    return _dot_small(a, b), jnp.sum(da * b, axis=-1) + jnp.sum(a * db, axis=-1)
 
 
 def esn_input(x, p: ESNParams):

@@ -194,9 +194,17 @@ def batch_rollout(controller: str, cfg: SimConfig, params, plant, ref, spec, x0=
     """vmap of ``rollout`` with ``axes`` = batch axis (0) or None for (params, plant, ref, spec)."""
     if x0 is None:
         x0 = jnp.zeros((4,), jnp.result_type(float))
-    f = jax.vmap(functools.partial(_scan_rollout, get_controller(controller), cfg),
-                 in_axes=(*axes, None))
-    return jax.jit(f)(params, plant, ref, spec, x0)
+    try:
+        f = _make_batch(controller, cfg, tuple(axes))
+    except TypeError:  # unhashable axes (e.g. a dict): not cached
+        f = _make_batch.__wrapped__(controller, cfg, tuple(axes))
+    return f(params, plant, ref, spec, x0)
+
+
+@functools.lru_cache(maxsize=64)
+def _make_batch(controller: str, cfg: SimConfig, axes: tuple):
+    """Jitted vmap, cached: a new jax.jit per call would recompile on every call."""
+    return jax.jit(jax.vmap(functools.partial(_scan_rollout, get_controller(controller), cfg), in_axes=(*axes, None)))
 
 
 def check_initial_errors(params, ref, cfg: SimConfig, x0=None, where: str = "anfc") -> np.ndarray:
