@@ -179,11 +179,34 @@ def make_rollout(controller: str, cfg: SimConfig):
     return jax.jit(functools.partial(_scan_rollout, ctrl, cfg))
 
 
+def trim_reference(ref):
+    """The reference without the sine and move slots that are zero in every run.
+
+    Such a slot adds exactly 0 to x_d and ẋ_d (0·sin, 0·smoothstep), so the result is the
+    same up to the rounding of a differently compiled sum (an ulp of x_d at most), and the
+    loop skips a sine and a cosine per slot and sample (≈ 10 % of a single-sine run). References given as tracers (under jit, vmap or grad) are returned as
+    they are: there the slots' values are not known.
+    """
+    try:
+        amp, dx = np.asarray(ref.amp), np.asarray(ref.move_dx)
+    except Exception:  # noqa: BLE001 - a tracer: values unknown
+        return ref
+    if amp.ndim == 0 or dx.ndim == 0:
+        return ref
+    keep_s = np.nonzero(np.any(amp != 0, axis=tuple(range(amp.ndim - 1))))[0]
+    keep_m = np.nonzero(np.any(dx != 0, axis=tuple(range(dx.ndim - 1))))[0]
+    take = lambda a, keep: np.take(np.asarray(a), keep, axis=-1)
+    return ref._replace(amp=take(ref.amp, keep_s), freq=take(ref.freq, keep_s), phase=take(ref.phase, keep_s),
+                        move_t0=take(ref.move_t0, keep_m), move_dur=take(ref.move_dur, keep_m),
+                        move_dx=take(ref.move_dx, keep_m))
+
+
 def rollout(controller: str, params, plant: PlantParams, ref, spec: FunnelParams, cfg: SimConfig,
             x0=None, jit: bool = True) -> Result:
     """One closed-loop run (or a batch, if called inside vmap). x0 defaults to rest at 0."""
     if x0 is None:
         x0 = jnp.zeros((4,), jnp.result_type(float))
+    ref = trim_reference(ref)
     if jit:
         return make_rollout(controller, cfg)(params, plant, ref, spec, x0)
     return _scan_rollout(get_controller(controller), cfg, params, plant, ref, spec, x0)
@@ -194,6 +217,7 @@ def batch_rollout(controller: str, cfg: SimConfig, params, plant, ref, spec, x0=
     """vmap of ``rollout`` with ``axes`` = batch axis (0) or None for (params, plant, ref, spec)."""
     if x0 is None:
         x0 = jnp.zeros((4,), jnp.result_type(float))
+    ref = trim_reference(ref)
     try:
         f = _make_batch(controller, cfg, tuple(axes))
     except TypeError:  # unhashable axes (e.g. a dict): not cached

@@ -47,8 +47,8 @@ QUICK = {
     "forward": {"runs": [{"dtype": "float32", "controllers": ["anfc", "pid"], "batches": [1, 4096]},
                          {"dtype": "float64", "controllers": ["anfc"], "batches": [1, 4096]}], "steps": 1000},
     "numpy": {"batches": [1, 4096], "steps": 100, "loop_runs": 1, "loop_steps": 200, "dtypes": ["float64"]},
-    "grad": {"batch": 256, "steps": [1000], "dtype": "float64", "mem_limit_gb": 6.0},
-    "reservoir": {"sizes": [32, 128], "batches": [256], "steps": 1000, "dtype": "float32"},
+    "grad": {"batch": 256, "steps": [1000], "dtype": "float64", "mem_limit_gb": 6.0, "remat": [True]},
+    "reservoir": {"sizes": [128], "batches": [256], "steps": 1000, "dtype": "float32"},
     "devices": {"batches": [4096], "steps": 1000, "dtype": "float32", "counts": [1, 2]},
     "check": {"horizon": 1.0, "tol": 1e-9},
 }
@@ -78,9 +78,13 @@ def _forward_fn(controller, cfg):
 
 
 def _forward_args(preset, controller, B, dtype):
+    """Inputs of the jitted rollout; the reference trimmed of its empty slots as rollout() and
+    batch_rollout() do (the NumPy baseline gets the same trimmed reference)."""
     import jax.numpy as jnp
+    from anfc_jax.rollout import trim_reference
     from common import cast, sine_batch
-    return (cast(preset.params(controller), dtype), cast(preset.plant, dtype), cast(sine_batch(B, preset.ramp), dtype),
+    ref = trim_reference(sine_batch(B, preset.ramp))
+    return (cast(preset.params(controller), dtype), cast(preset.plant, dtype), cast(ref, dtype),
             cast(preset.spec, dtype), jnp.zeros((4,), dtype))
 
 
@@ -208,8 +212,9 @@ def _numpy_inputs(preset, controller, B, dtype):
     import numpy_ref as nr
     from common import sine_batch
     dt = np.dtype(dtype).type
+    from anfc_jax.rollout import trim_reference
     return (nr.to_numpy(preset.params(controller), dt), nr.to_numpy(preset.plant, dt),
-            nr.to_numpy(sine_batch(B, preset.ramp), dt), nr.to_numpy(preset.spec, dt))
+            nr.to_numpy(trim_reference(sine_batch(B, preset.ramp)), dt), nr.to_numpy(preset.spec, dt))
 
 
 def worker_check(cfg, dtype):
@@ -312,7 +317,7 @@ def run_all(conf, only):
                 recs += _spawn("numpy", c, dtype)
         elif section == "grad":
             for T in c["steps"]:
-                for remat in (False, True):
+                for remat in c.get("remat", (False, True)):
                     recs += _spawn("grad", dict(c, T=T, remat=remat), c["dtype"])
         elif section == "reservoir":
             recs += _spawn("reservoir", c, c["dtype"])
