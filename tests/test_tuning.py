@@ -84,9 +84,10 @@ def test_cascade_reproduces_the_working_set_on_the_default_model():
     np.testing.assert_allclose(p.phiinf, [0.028, 2.0, 0.2, 20.0], rtol=1e-12)
     np.testing.assert_allclose(p.k, 3 * np.array([20, 60, 150, 400.0]) * p.phiinf, rtol=1e-12)
     np.testing.assert_allclose(p.lam[2], [15, 120, 1500, 800], rtol=1e-12)
-    np.testing.assert_allclose(p.phi0, [0.12, 0, 0, 0])  # constant inner funnels, F1 = spec
-    d = presets.get("default").params("anfc")  # ... which is the default preset's ANFC set
-    for f in ("k", "lam", "phi0", "phiinf", "a"):
+    np.testing.assert_allclose(p.phi0, [0.12, 8.571428571428571, 0.8571428571428571, 85.71428571428571],
+                               rtol=1e-12)  # F1 = spec; inner funnels widen like F1 (φ0 = φ∞·0.12/0.028)
+    d = presets.get("default").params("anfc")  # the default preset's gains, CTDs and φ∞
+    for f in ("k", "lam", "phiinf", "a"):
         np.testing.assert_allclose(getattr(p, f), getattr(d, f), rtol=1e-12)
     soft = pre.model._replace(k=250.0)  # half the resonance -> half the bandwidths, λ3, λ4 / 4
     p2 = cascade.cascade_params(pre.replace(model=soft), "anfc")

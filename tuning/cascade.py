@@ -17,10 +17,12 @@ means a motor-speed error ω4·φ∞3:
 The constants are calibrated so that the default model (SPEC §1) gives exactly the
 working set of SPEC §7: ω = (20, 60, 150, 400), φ∞ = (0.028, 2, 0.2, 20),
 k_i = 3·ω_i·φ∞_i (derived gain form; ANC: k_i = ω_i), CTD λ = (15, 120, 1500, 800)
-scaled with ω4/400 (λ1, λ2 ∝ s⁻¹; λ3, λ4 ∝ s⁻²). The inner funnels are constant
-(φ0_i = 0, i ≥ 2), as in the ``default`` preset: SPEC §7's φ0_i = 4.3·φ∞_i divides the
-derived-form gain k/F by ~5 exactly at start-up, when the plant breaks away from stiction
-and crosses the backlash gap (docs/derivation.md §8). The damping
+scaled with ω4/400 (λ1, λ2 ∝ s⁻¹; λ3, λ4 ∝ s⁻²), φ0_i = φ∞_i·0.12/0.028 (inner funnels
+wide at start-up, like F1). The ``default`` preset now uses constant inner funnels
+(φ0_i = 0) to soften the untuned start-up kick; as a *start for tuning* that was worse,
+measured: after the same 150 Adam steps the loop left F2 on 13.7 % of the held-out
+samples, against none from the widening funnels (docs/tuning.md).
+The damping
 terms b_m, b_l enter the law as model feed-forward and do not move the bandwidths.
 F1 (φ0_1, φ∞1, a_1) stays the user's specification.
 """
@@ -58,7 +60,7 @@ def cascade_params(preset, controller: str):
     phiinf[1] = C_PHI[0] * w[1] * phiinf[0]
     phiinf[2] = C_PHI[1] * mdl.J_l * w[2] * phiinf[1] / mdl.k
     phiinf[3] = C_PHI[2] * w[3] * phiinf[2]
-    phi0 = np.zeros(4)  # constant inner funnels
+    phi0 = phiinf * 0.12 / 0.028  # widening inner funnels (see the module docstring)
     phi0[0] = float(np.asarray(preset.spec.phi0)[0])
     a = np.array(base.a, float)
     a[0] = float(np.asarray(preset.spec.a)[0])

@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     a("--optimizer", default=d.optimizer, help="adam | cmaes (CMA-ES at the same number of rollouts)")
     a("--popsize", type=_int, default=d.popsize, help="CMA-ES population (default: %(default)s)")
     a("--cmaes-sigma", type=_float, default=d.cmaes_sigma, help="CMA-ES step in log-units (default: %(default)s)")
-    a("--weights", default=d.weights, help="barrier=10,track=1,effort=1e-3,smooth=1e-3,diverged=100,width=0.1")
+    a("--weights", default=d.weights, help="barrier=10,track=1,effort=1e-3,smooth=1e-3,diverged=100,width=1")
     a("--tracking", default=d.tracking, help="rms | iae (default: %(default)s)")
     a("--aggregate", default=d.aggregate, help="mean | cvar | worst over the batch (default: %(default)s)")
     a("--cvar-alpha", type=_float, default=d.cvar_alpha)

@@ -16,7 +16,10 @@ no gradient.
 The tracking funnel F1 is the user's specification: surface 1's barrier and the tracking
 normalisation use the spec funnel and the *start* φ∞1, never a tuned one, so widening the
 funnel cannot lower the loss. Inner funnels F2..F4 are design parameters: when tuned,
-their barrier uses the tuned funnel and ``width``·Σ log(φ∞_i/φ∞_i(start)) is added.
+their barrier uses the tuned funnel and ``width``·Σ max(log(φ∞_i/φ∞_i(start)), 0)² is
+added: widening costs, narrowing is neither rewarded nor penalised (a symmetric log term
+was tried first; its reward for narrowing drove inner funnels so tight that the tuned loop
+chattered and left F2..F4, see docs/tuning.md).
 """
 from __future__ import annotations
 
@@ -36,7 +39,7 @@ class LossConfig:
     effort: float = 1e-3  # weight of mean (u/u_max)²
     smooth: float = 1e-3  # weight of mean (Δu/u_max)² per ms
     diverged: float = 100.0  # weight of the diverged fraction of the horizon
-    width: float = 0.1  # weight of Σ log(φ∞_i/φ∞_i,start) over tuned funnel widths
+    width: float = 1.0  # weight of Σ max(log(φ∞_i/φ∞_i,start), 0)² over tuned funnel widths
     tracking: str = "rms"  # "rms" | "iae"
     surfaces: tuple = (1.0, 1.0, 1.0, 1.0)  # barrier weight per error surface (0 = off)
     onset: float = 0.9  # barrier starts at |e|/F = onset

@@ -103,7 +103,7 @@ def width_mask(space: ParamSpace) -> np.ndarray:
 def objective_loss(st: Static, u, base, plants, refs, spec, phiinf_start):
     """(loss, parts) of u over a batch of (plant, ref) pairs.
 
-    loss = aggregate_b(Σ weighted parts of run b) + width·Σ_tuned log(φ∞_i/φ∞_i,start).
+    loss = aggregate_b(Σ weighted parts of run b) + width·Σ_tuned max(log(φ∞_i/φ∞_i,start), 0)².
     Parts are batch means (for display); surface 1 uses the spec funnel and φ∞1(start).
     """
     space = st.space
@@ -119,7 +119,8 @@ def objective_loss(st: Static, u, base, plants, refs, spec, phiinf_start):
     mask = width_mask(space)
     width = jnp.zeros((), dtype)
     if mask.any() and st.lc.width > 0:
-        width = st.lc.width * jnp.sum(mask * jnp.log(jnp.asarray(p.phiinf) / phiinf_start))
+        widen = jnp.maximum(jnp.log(jnp.asarray(p.phiinf) / phiinf_start), 0.0)
+        width = st.lc.width * jnp.sum(mask * widen ** 2)
     out = {k: jnp.mean(v) for k, v in parts.items()}
     out["width"] = width
     out["diverged_runs"] = jnp.sum(acc.diverged > 0).astype(dtype)

@@ -27,7 +27,7 @@ def loss_curve(history: list, baseline: dict | None, path: str, batch: int) -> N
         hb = baseline["history"]
         xb = (np.array([h["generation"] for h in hb]) + 1) * baseline["popsize"] * batch
         ax.plot(xb, [h["best_loss"] for h in hb], "r--", lw=2, label="CMA-ES best so far")
-    ax.set_yscale("symlog", linthresh=1e-6)  # the width part (and so the loss) can be negative
+    ax.set_yscale("log")
     ax.set_xlabel("rollouts")
     ax.set_ylabel("loss")
     ax.grid(True, which="both", alpha=0.3)

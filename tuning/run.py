@@ -1,7 +1,8 @@
 """The tuning pipeline behind ``anfc-tune``: start point, optional global stage, Adam, report.
 
     start  : "start" (the preset as given), "cascade" (model-based bandwidth cascade,
-             derived gain form; see cascade.py) or "auto" (the one with the lower loss)
+             derived gain form; see cascade.py) or "auto": the cascade whenever none of
+             its training runs diverges (ANFC/ANC), else the start with the lower loss
     global : optional CMA-ES stage over u before the gradient stage
     local  : optax Adam (default) or CMA-ES (``optimizer="cmaes"``) at the same rollouts
     report : tuned preset, held-out scores before/after, the paper's two cases, figures
@@ -331,7 +332,7 @@ def tune(c: TuneConfig, out: str, resume: bool = False, overwrite: bool = False,
         obj = make_objective(s, base, gain_form, plants, refs, spec, _start_phiinf(base, spec))
         u0 = np.asarray(start["u0"], float)
     else:
-        scores, notes, objs = {}, {}, {}
+        scores, notes, objs, diverging = {}, {}, {}, {}
         for name, (params, gf) in cands.items():
             try:
                 u = s.space.encode(params)
@@ -341,14 +342,19 @@ def tune(c: TuneConfig, out: str, resume: bool = False, overwrite: bool = False,
                 notes[name] = str(exc)
                 continue
             o = make_objective(s, params, gf, plants, refs, spec, _start_phiinf(params, spec))
-            scores[name] = float(o.value(jnp.asarray(u))[0])
+            val, parts = o.value(jnp.asarray(u))
+            scores[name] = float(val)
+            diverging[name] = float(parts["diverged_runs"]) > 0
             objs[name] = (o, u)
         if not scores:
             raise ValueError(f"no start point lies inside the bounds: {notes}")
-        name = min(scores, key=lambda k: scores[k] if math.isfinite(scores[k]) else math.inf)
+        if "cascade" in scores and math.isfinite(scores["cascade"]) and not diverging["cascade"]:
+            name = "cascade"  # measured: it generalises where other starts over-fit (docs/tuning.md)
+        else:
+            name = min(scores, key=lambda k: scores[k] if math.isfinite(scores[k]) else math.inf)
         obj, u0 = objs[name]
         base, gain_form = cands[name]
-        start = {"name": name, "gain_form": gain_form, "scores": scores, "notes": notes}
+        start = {"name": name, "gain_form": gain_form, "scores": scores, "diverging": diverging, "notes": notes}
         log(f"start point: {name} (loss {scores[name]:.4g}; candidates {scores})")
         if c.global_stage == "cmaes" and c.global_generations:
             g = optimize.run_cmaes(obj.population_value, u0, s.space.lower(), s.space.upper(), sigma=2.0,
