@@ -27,12 +27,14 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 
-SECTIONS = ("check", "forward", "numpy", "grad", "reservoir", "devices")
+ORIGINAL_COMMIT = "d27640b"  # the core before the performance work of issue 4
+SECTIONS = ("check", "forward", "numpy", "grad", "reservoir", "devices", "original")
 
 FULL = {
     # forward: a list of runs, each (dtype, controllers, batches); T = 10,000 steps everywhere
     "forward": {"runs": [{"dtype": "float32", "controllers": ["anfc", "anc", "pid"], "batches": [1, 16, 256, 4096, 16384]},
-                         {"dtype": "float64", "controllers": ["anfc"], "batches": [1, 16, 256, 4096, 16384]},
+                         {"dtype": "float32", "controllers": ["anfc"], "batches": [512]},
+                         {"dtype": "float64", "controllers": ["anfc"], "batches": [1, 16, 256, 512, 4096, 16384]},
                          {"dtype": "float64", "controllers": ["anc", "pid"], "batches": [1, 256, 4096]}],
                 "steps": 10_000},
     # NumPy: per-step cost does not depend on T, so fewer steps are timed (the records say how many)
@@ -42,6 +44,8 @@ FULL = {
     "reservoir": {"sizes": [6, 32, 128], "batches": [256], "steps": 10_000, "dtype": "float32"},
     "devices": {"batches": [256, 4096], "steps": 10_000, "dtype": "float32", "counts": [1, 2]},
     "check": {"horizon": 1.0, "tol": 1e-9},
+    # throughput does not depend on T at T >= 1000: the original core is timed over 2,000 steps
+    "original": {"commit": ORIGINAL_COMMIT, "batches": [512, 4096], "steps": 2000, "dtypes": ["float32", "float64"]},
 }
 QUICK = {
     "forward": {"runs": [{"dtype": "float32", "controllers": ["anfc", "pid"], "batches": [1, 4096]},
@@ -50,7 +54,8 @@ QUICK = {
     "grad": {"batch": 256, "steps": [1000], "dtype": "float64", "mem_limit_gb": 6.0, "remat": [True]},
     "reservoir": {"sizes": [128], "batches": [256], "steps": 1000, "dtype": "float32"},
     "devices": {"batches": [4096], "steps": 1000, "dtype": "float32", "counts": [1, 2]},
-    "check": {"horizon": 1.0, "tol": 1e-9},
+    "check": {"horizon": 1.0, "tol": 1e-9, "random": False},
+    "original": {"commit": ORIGINAL_COMMIT, "batches": [4096], "steps": 1000, "dtypes": ["float32"]},
 }
 
 
@@ -228,7 +233,8 @@ def worker_check(cfg, dtype):
     preset = presets.get("default")
     sim = preset.sim.replace(horizon=cfg["horizon"])
     paper = references.stack([references.paper_case(c, preset.ramp) for c in references.PAPER_CASES])
-    for name, ref in (("paper cases", paper), ("8 random sines", sine_batch(8, preset.ramp, seed=1))):
+    cases = [("paper cases", paper)] + ([("8 random sines", sine_batch(8, preset.ramp, seed=1))] if cfg.get("random", True) else [])
+    for name, ref in cases:
         for controller in ("anfc", "anc"):
             p = preset.params(controller)
             r = batch_rollout(controller, sim, p, preset.plant, ref, preset.spec, axes=(None, None, 0, None))
@@ -275,7 +281,38 @@ def worker_numpy(cfg, dtype):
         log(f"  numpy-vectorised anfc {dtype} B={B} T={T}: {med:.2f} s = {B * T / med:.3g} steps/s")
 
 
-WORKERS = {"forward": worker_forward, "reservoir": worker_reservoir, "devices": worker_devices,
+def worker_original(cfg, dtype):
+    """The same ANFC forward workload on the core as of ORIGINAL_COMMIT (from git), for the speed-up."""
+    import importlib
+    import tempfile
+    jax = _setup(dtype)
+    import jax.numpy as jnp
+    from anfc_jax import presets
+    from common import cast, jax_sync, record, sine_batch, time_calls
+    tmp = tempfile.mkdtemp(prefix="anfc_orig_")
+    arch = subprocess.run(["git", "-C", ROOT, "archive", cfg["commit"], "anfc_jax"], stdout=subprocess.PIPE, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", tmp], input=arch, check=True)
+    os.rename(os.path.join(tmp, "anfc_jax"), os.path.join(tmp, "anfc_orig"))
+    sys.path.insert(0, tmp)
+    orig = importlib.import_module("anfc_orig.rollout")
+    preset = presets.get("default")
+    for B in cfg["batches"]:
+        T = cfg["steps"]
+        sim = preset.sim.replace(horizon=T * preset.sim.h, record=False)
+        args = (cast(preset.params("anfc"), dtype), cast(preset.plant, dtype), cast(sine_batch(B, preset.ramp), dtype),
+                cast(preset.spec, dtype), jnp.zeros((4,), dtype))
+        fn = jax.jit(jax.vmap(orig.make_rollout("anfc", sim), in_axes=(None, None, 0, None, None)))
+        t0 = time.perf_counter()
+        compiled = fn.lower(*args).compile()
+        compile_s = time.perf_counter() - t0
+        med, walls, cpu = time_calls(lambda: compiled(*args), _repeats(B, T), jax_sync)
+        rec = record("original", "jax-original", "anfc", dtype, B, T, preset.esn.n, 1, med, compile_seconds=compile_s,
+                     repeats=walls, cpu_seconds=cpu, commit=cfg["commit"])
+        emit(rec)
+        log(f"  original core ({cfg['commit']}) anfc {dtype} B={B} T={T}: {med:.3f} s, {rec['steps_per_second']:.3g} steps/s")
+
+
+WORKERS = {"original": worker_original, "forward": worker_forward, "reservoir": worker_reservoir, "devices": worker_devices,
            "grad": worker_grad, "check": worker_check, "numpy": worker_numpy}
 
 
@@ -330,6 +367,9 @@ def run_all(conf, only):
                 recs += _spawn("devices", c, c["dtype"])
         elif section == "check":
             recs += _spawn("check", c, "float64")
+        elif section == "original":
+            for dtype in c["dtypes"]:
+                recs += _spawn("original", c, dtype)
     return env0, recs
 
 
@@ -381,6 +421,13 @@ def summarise(recs):
                                        "xla_bytes": big["memory_xla_grad"].get("total_bytes"),
                                        "rss_peak_bytes": big.get("rss_peak_bytes"),
                                        "hit": (big.get("rss_peak_bytes") or 0) <= 2 * 2 ** 30}
+    s["speedup_over_original_core"] = []
+    for r in _find(recs, section="original"):
+        cur = _find(recs, section="forward", controller="anfc", dtype=r["dtype"], batch=r["batch"])
+        if cur:
+            s["speedup_over_original_core"].append({"dtype": r["dtype"], "batch": r["batch"], "original": r["steps_per_second"],
+                                                    "current": cur[0]["steps_per_second"],
+                                                    "speedup": cur[0]["steps_per_second"] / r["steps_per_second"]})
     c = _find(recs, section="check")
     if c:
         t["numpy_agreement"] = {"tol": c[0]["tol"], "value": max(r["max_abs_state_error"] for r in c),
@@ -397,7 +444,7 @@ def table(env, recs, summary) -> str:
     for r in recs:
         if "error" in r:
             L.append(f"| {r['section']} | ERROR: {r['error']} ({r.get('dtype')}) |")
-        elif r.get("section") in ("forward", "numpy", "reservoir", "devices"):
+        elif r.get("section") in ("forward", "numpy", "reservoir", "devices", "original"):
             L.append(f"| {r['section']} | {r['impl']} | {r['controller']} | {r['dtype']} | {r['batch']} | {r['steps']} | "
                      f"{r['reservoir_size']} | {r['devices']} | {_fmt(r['seconds'], '.3f')} | {_fmt(r['steps_per_second'])} | "
                      f"{_fmt(r.get('compile_seconds'), '.1f')} |")
@@ -407,6 +454,10 @@ def table(env, recs, summary) -> str:
         for q in ratios:
             L.append(f"| {q['dtype']} | {q['batch']} | {_fmt(q['jax_steps_per_second'])} | {_fmt(q['over_numpy_loop'], '.0f')} | "
                      f"{_fmt(q['over_numpy_vectorised'], '.1f')} |")
+    if summary.get("speedup_over_original_core"):
+        L += ["", "| dtype | B | original core steps/s | current steps/s | speed-up |", "|---|---:|---:|---:|---:|"]
+        for q in summary["speedup_over_original_core"]:
+            L.append(f"| {q['dtype']} | {q['batch']} | {_fmt(q['original'])} | {_fmt(q['current'])} | {q['speedup']:.2f} |")
     g = _find(recs, section="grad")
     if g:
         L += ["", "| T | B | remat | forward s | value_and_grad s | ratio | XLA buffers MiB | peak RSS MiB |",
