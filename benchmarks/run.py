@@ -27,8 +27,43 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 
+def worker_ops(cfg, dtype):
+    """ns per element of the transcendental functions the loop is made of, XLA:CPU vs NumPy, on
+    4096-element arrays (what bounds the loop: ≈ 90 transcendental evaluations per step)."""
+    jax = _setup(dtype)
+    import jax.numpy as jnp
+    import numpy as np
+    from common import jax_sync, time_calls
+    n, reps = 4096, cfg["reps"]
+    ops = {"tanh": (jnp.tanh, np.tanh), "exp": (lambda x: jnp.exp(-x), lambda x: np.exp(-x)),
+           "log": (lambda x: jnp.log(x + 1.5), lambda x: np.log(x + 1.5)), "sin": (jnp.sin, np.sin),
+           "pow": (lambda x: jnp.power(x + 1.5, 0.25), lambda x: np.power(x + 1.5, 0.25)),
+           "divide": (lambda x: 1.0 / (x + 2.0), lambda x: 1.0 / (x + 2.0))}
+    for name, (jf, nf) in ops.items():
+        def chain(x, f=jf):
+            def body(i, x):
+                for _ in range(10):
+                    x = f(x)
+                return x
+            return jax.lax.fori_loop(0, reps, body, x)
+        x = jnp.linspace(0.1, 0.9, n, dtype=dtype)
+        c = jax.jit(chain).lower(x).compile()
+        t_x, _, _ = time_calls(lambda: c(x), 3, jax_sync)
+        xn = np.linspace(0.1, 0.9, n).astype(dtype)
+
+        def npchain(x=xn, f=nf):
+            for _ in range(reps // 10):
+                for _ in range(10):
+                    x = f(x)
+            return x
+        t_n, _, _ = time_calls(npchain, 3)
+        emit({"section": "ops", "impl": "jax", "op": name, "dtype": dtype, "ns_per_element": t_x / (reps * 10 * n) * 1e9,
+              "numpy_ns_per_element": t_n / (reps // 10 * 10 * n) * 1e9})
+        log(f"  ops {dtype} {name}: XLA {t_x / (reps * 10 * n) * 1e9:.2f} ns, NumPy {t_n / (reps // 10 * 10 * n) * 1e9:.2f} ns per element")
+
+
 ORIGINAL_COMMIT = "d27640b"  # the core before the performance work of issue 4
-SECTIONS = ("check", "forward", "numpy", "grad", "reservoir", "devices", "original")
+SECTIONS = ("check", "forward", "numpy", "grad", "reservoir", "devices", "original", "ops")
 
 FULL = {
     # forward: a list of runs, each (dtype, controllers, batches); T = 10,000 steps everywhere
@@ -46,6 +81,7 @@ FULL = {
     "check": {"horizon": 1.0, "tol": 1e-9},
     # throughput does not depend on T at T >= 1000: the original core is timed over 2,000 steps
     "original": {"commit": ORIGINAL_COMMIT, "batches": [512, 4096], "steps": 2000, "dtypes": ["float32", "float64"]},
+    "ops": {"reps": 300, "dtypes": ["float32", "float64"]},
 }
 QUICK = {
     "forward": {"runs": [{"dtype": "float32", "controllers": ["anfc", "pid"], "batches": [1, 4096]},
@@ -56,6 +92,7 @@ QUICK = {
     "devices": {"batches": [4096], "steps": 1000, "dtype": "float32", "counts": [1, 2]},
     "check": {"horizon": 1.0, "tol": 1e-9, "random": False},
     "original": {"commit": ORIGINAL_COMMIT, "batches": [4096], "steps": 1000, "dtypes": ["float32"]},
+    "ops": {"reps": 50, "dtypes": ["float64"]},
 }
 
 
@@ -312,7 +349,7 @@ def worker_original(cfg, dtype):
         log(f"  original core ({cfg['commit']}) anfc {dtype} B={B} T={T}: {med:.3f} s, {rec['steps_per_second']:.3g} steps/s")
 
 
-WORKERS = {"original": worker_original, "forward": worker_forward, "reservoir": worker_reservoir, "devices": worker_devices,
+WORKERS = {"ops": worker_ops, "original": worker_original, "forward": worker_forward, "reservoir": worker_reservoir, "devices": worker_devices,
            "grad": worker_grad, "check": worker_check, "numpy": worker_numpy}
 
 
@@ -367,6 +404,9 @@ def run_all(conf, only):
                 recs += _spawn("devices", c, c["dtype"])
         elif section == "check":
             recs += _spawn("check", c, "float64")
+        elif section == "ops":
+            for dtype in c["dtypes"]:
+                recs += _spawn("ops", c, dtype)
         elif section == "original":
             for dtype in c["dtypes"]:
                 recs += _spawn("original", c, dtype)
@@ -454,6 +494,11 @@ def table(env, recs, summary) -> str:
         for q in ratios:
             L.append(f"| {q['dtype']} | {q['batch']} | {_fmt(q['jax_steps_per_second'])} | {_fmt(q['over_numpy_loop'], '.0f')} | "
                      f"{_fmt(q['over_numpy_vectorised'], '.1f')} |")
+    ops = _find(recs, section="ops")
+    if ops:
+        L += ["", "| op (ns per element, 4096) | dtype | XLA:CPU | NumPy |", "|---|---|---:|---:|"]
+        for r in ops:
+            L.append(f"| {r['op']} | {r['dtype']} | {r['ns_per_element']:.2f} | {r['numpy_ns_per_element']:.2f} |")
     if summary.get("speedup_over_original_core"):
         L += ["", "| dtype | B | original core steps/s | current steps/s | speed-up |", "|---|---:|---:|---:|---:|"]
         for q in summary["speedup_over_original_core"]:
