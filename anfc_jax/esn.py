@@ -29,7 +29,9 @@ def make_esn(n: int = 6, seed: int = 0, rho: float = 0.9, input_gain: float = 1.
                      input_scale=np.asarray(input_scale, dtype=float), C=float(C), leak=float(leak))
 
 
-UNROLL_MAX_N = 16  # products with at most this many terms are written out (see matvec)
+UNROLL_MAX_N = 8  # products with at most this many terms are written out (see matvec; measured
+# crossover on XLA:CPU at batch 4096: N = 4, 6 written out 1.6×, 1.3× faster than matmul, N = 8 even,
+# N = 16 matmul 1.5× faster)
 
 
 def matvec(A, v):

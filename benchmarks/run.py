@@ -530,6 +530,29 @@ def table(env, recs, summary) -> str:
     return "\n".join(L)
 
 
+def update_readme(path):
+    """Replace the text between the table markers of benchmarks/README.md by the table of ``path``."""
+    with open(path) as fh:
+        d = json.load(fh)
+    readme = os.path.join(HERE, "README.md")
+    with open(readme) as fh:
+        text = fh.read()
+    start, end = "<!-- table:start -->", "<!-- table:end -->"
+    if start not in text or end not in text:
+        raise SystemExit(f"{readme}: no {start} ... {end} markers")
+    env = d["environment"]
+    head = (f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(os.path.getmtime(path)))}, mode {env.get('mode')}, "
+            f"{env.get('wall_seconds', 0):.0f} s, load average {env['loadavg'][0]:.1f} at start and "
+            f"{env.get('loadavg_end', [float('nan')])[0]:.1f} at the end (from `{os.path.relpath(path, ROOT)}`).")
+    new = text[:text.index(start) + len(start)] + "\n" + head + "\n\n" + d["table"] + "\n" + text[text.index(end):]
+    tmp = readme + f".tmp{os.getpid()}"
+    with open(tmp, "w") as fh:
+        fh.write(new)
+    os.replace(tmp, readme)
+    log(f"updated {readme}")
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a subset that finishes in under two minutes")
@@ -538,7 +561,10 @@ def main(argv=None):
     ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--dtype", default="float64", help=argparse.SUPPRESS)
     ap.add_argument("--config", help=argparse.SUPPRESS)
+    ap.add_argument("--update-readme", metavar="JSON", help="write the table of a results file into benchmarks/README.md")
     a = ap.parse_args(argv)
+    if a.update_readme:
+        return update_readme(a.update_readme)
     if a.worker:
         sys.path.insert(0, HERE)
         WORKERS[a.worker](json.loads(a.config), a.dtype)
