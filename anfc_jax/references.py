@@ -1,4 +1,4 @@
-"""Reference signals x_d(t) as JAX functions of t with exact derivatives (by jax.jvp).
+"""Reference signals x_d(t) as JAX functions of t with exact derivatives.
 
 One fixed-shape pytree ``RefParams`` covers every family, so references of different
 families batch in one ``vmap``:
@@ -11,7 +11,7 @@ raw form); s is the quintic smoothstep (zero speed and acceleration at both ends
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -106,27 +106,66 @@ def paper_case(case: str, ramp: float = DEFAULT_RAMP) -> RefParams:
 PAPER_CASES = ("case1", "case2")
 
 
-def _ramp(t, T_r):
+class SplitRef(NamedTuple):
+    """A reference split into per-component scalars, with its loop-invariant factors."""
+
+    amp: tuple  # N_SINES × rad
+    w: tuple  # N_SINES × rad/s, 2π·f
+    phase: tuple  # N_SINES × rad
+    chirp_amp: Any
+    chirp_f0: Any
+    chirp_k: Any  # Hz/s, (f1 − f0)/(2 T_c)
+    move_t0: tuple
+    move_dur: tuple
+    move_dx: tuple
+    offset: Any
+    ramp: Any
+
+
+def split(ref: RefParams) -> "SplitRef":
+    """Per-component view of a reference with its loop-invariant factors (2π·f, chirp rate)."""
+    split = lambda a: tuple(a[..., j] for j in range(a.shape[-1]))
+    return SplitRef(split(ref.amp), split(2.0 * jnp.pi * ref.freq), split(ref.phase), ref.chirp_amp,
+                 ref.chirp_f0, (ref.chirp_f1 - ref.chirp_f0) / (2.0 * ref.chirp_T),
+                 split(ref.move_t0), split(ref.move_dur), split(ref.move_dx), ref.offset, ref.ramp)
+
+
+def split_value_and_derivative(r: SplitRef, t):
+    """(x_d(t), ẋ_d(t)) with the derivative written out by hand (checked against jax.jvp in
+    the tests), term by term: a sum over the padded sine/move axis is a reduction the CPU
+    backend does not vectorise over a batch (≈ 3× slower in the scanned loop)."""
+    osc = dosc = moves = dmoves = 0.0
+    for amp, w, ph in zip(r.amp, r.w, r.phase):
+        arg = w * t + ph
+        osc = osc + amp * jnp.sin(arg)
+        dosc = dosc + amp * (jnp.cos(arg) * w)
+    two_pi = 2.0 * jnp.pi
+    kt = r.chirp_k * t
+    arg = two_pi * (r.chirp_f0 * t + kt * t)
+    osc = osc + r.chirp_amp * jnp.sin(arg)
+    dosc = dosc + r.chirp_amp * (jnp.cos(arg) * (two_pi * (r.chirp_f0 + (kt + kt))))
+    for t0, dur, dx in zip(r.move_t0, r.move_dur, r.move_dx):
+        u = (t - t0) / dur
+        sm = jnp.clip(u, 0.0, 1.0)
+        inside = (u > 0.0) & (u < 1.0)
+        moves = moves + dx * (sm * sm * sm * (10.0 + sm * (-15.0 + 6.0 * sm)))
+        dmoves = dmoves + dx * jnp.where(inside, 30.0 * (sm * sm) * ((1.0 - sm) * (1.0 - sm)) / dur, 0.0)
+    T_r = r.ramp
     safe = jnp.where(T_r > 0, T_r, 1.0)
-    return jnp.where(t < T_r, 0.5 * (1.0 - jnp.cos(jnp.pi * t / safe)), 1.0)
-
-
-def _smoothstep(s):
-    s = jnp.clip(s, 0.0, 1.0)
-    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
-
-
-def value(ref: RefParams, t):
-    osc = jnp.sum(ref.amp * jnp.sin(2.0 * jnp.pi * ref.freq * t + ref.phase))
-    k = (ref.chirp_f1 - ref.chirp_f0) / (2.0 * ref.chirp_T)
-    osc = osc + ref.chirp_amp * jnp.sin(2.0 * jnp.pi * (ref.chirp_f0 * t + k * t * t))
-    moves = jnp.sum(ref.move_dx * _smoothstep((t - ref.move_t0) / ref.move_dur))
-    return ref.offset + _ramp(t, ref.ramp) * osc + moves
+    on = t < T_r
+    x = jnp.pi * t / safe
+    ramp = jnp.where(on, 0.5 * (1.0 - jnp.cos(x)), 1.0)
+    dramp = jnp.where(on, 0.5 * (jnp.sin(x) * (jnp.pi / safe)), 0.0)
+    return r.offset + ramp * osc + moves, dramp * osc + ramp * dosc + dmoves
 
 
 def value_and_derivative(ref: RefParams, t):
-    """(x_d(t), ẋ_d(t)), the derivative exact by forward-mode AD."""
-    return jax.jvp(lambda tt: value(ref, tt), (t,), (jnp.ones_like(t),))
+    """(x_d(t), ẋ_d(t)), both exact."""
+    return split_value_and_derivative(split(ref), t)
+
+
+def value(ref: RefParams, t):
+    return value_and_derivative(ref, t)[0]
 
 
 def stack(refs: Sequence[RefParams]) -> RefParams:

@@ -70,66 +70,14 @@ def _join_state(cs):
     return cs
 
 
-class _RefC(NamedTuple):
-    """A reference split into per-component scalars, with its loop-invariant factors."""
-
-    amp: tuple  # N_SINES × rad
-    w: tuple  # N_SINES × rad/s, 2π·f
-    phase: tuple  # N_SINES × rad
-    chirp_amp: Any
-    chirp_f0: Any
-    chirp_k: Any  # Hz/s, (f1 − f0)/(2 T_c)
-    move_t0: tuple
-    move_dur: tuple
-    move_dx: tuple
-    offset: Any
-    ramp: Any
-
-
-def _ref_split(ref) -> _RefC:
-    split = lambda a: tuple(a[..., j] for j in range(a.shape[-1]))
-    return _RefC(split(ref.amp), split(2.0 * jnp.pi * ref.freq), split(ref.phase), ref.chirp_amp,
-                 ref.chirp_f0, (ref.chirp_f1 - ref.chirp_f0) / (2.0 * ref.chirp_T),
-                 split(ref.move_t0), split(ref.move_dur), split(ref.move_dx), ref.offset, ref.ramp)
-
-
-def _ref_value_and_derivative(r: _RefC, t):
-    """``references.value_and_derivative`` (the same formula, derivative written out by hand),
-    term by term: a sum over the padded sine/move axis is a reduction the CPU backend does
-    not vectorise over the batch (≈ 3× slower)."""
-    osc = dosc = moves = dmoves = 0.0
-    for amp, w, ph in zip(r.amp, r.w, r.phase):
-        arg = w * t + ph
-        osc = osc + amp * jnp.sin(arg)
-        dosc = dosc + amp * (jnp.cos(arg) * w)
-    two_pi = 2.0 * jnp.pi
-    kt = r.chirp_k * t
-    arg = two_pi * (r.chirp_f0 * t + kt * t)
-    osc = osc + r.chirp_amp * jnp.sin(arg)
-    dosc = dosc + r.chirp_amp * (jnp.cos(arg) * (two_pi * (r.chirp_f0 + (kt + kt))))
-    for t0, dur, dx in zip(r.move_t0, r.move_dur, r.move_dx):
-        u = (t - t0) / dur
-        sm = jnp.clip(u, 0.0, 1.0)
-        inside = (u > 0.0) & (u < 1.0)
-        moves = moves + dx * (sm * sm * sm * (10.0 + sm * (-15.0 + 6.0 * sm)))
-        dmoves = dmoves + dx * jnp.where(inside, 30.0 * (sm * sm) * ((1.0 - sm) * (1.0 - sm)) / dur, 0.0)
-    T_r = r.ramp
-    safe = jnp.where(T_r > 0, T_r, 1.0)
-    on = t < T_r
-    x = jnp.pi * t / safe
-    ramp = jnp.where(on, 0.5 * (1.0 - jnp.cos(x)), 1.0)
-    dramp = jnp.where(on, 0.5 * (jnp.sin(x) * (jnp.pi / safe)), 0.0)
-    return r.offset + ramp * osc + moves, dramp * osc + ramp * dosc + dmoves
-
-
 def _scan_rollout(controller: Controller, cfg: SimConfig, params, plant: PlantParams, ref,
                   spec: FunnelParams, x0):
     dtype = jnp.result_type(x0)
     h = cfg.h
     n = cfg.n_steps
     t0 = jnp.zeros((), dtype)
-    ref_c = _ref_split(ref)
-    xd0, xdd0 = _ref_value_and_derivative(ref_c, t0)
+    ref_c = references.split(ref)
+    xd0, xdd0 = references.split_value_and_derivative(ref_c, t0)
     cstate0 = controller.init(params, Measurement(t0, x0, xd0, xdd0, plant.u_max), cfg)
     carry0 = (plant_mod.unstack(x0), _split_state(cstate0), metrics.acc_init(dtype), jnp.zeros((), bool),
               (xd0, xdd0), plant_mod.disturbances(t0, h, cfg.substeps, plant))
@@ -163,7 +111,7 @@ def _scan_rollout(controller: Controller, cfg: SimConfig, params, plant: PlantPa
             u_cmd_rec = jnp.where(jnp.isfinite(u_cmd), u_cmd, 0.0)
             out = Record(t, x, xd, xd_dot, u_rec, u_cmd_rec, e, F, viol, info.wnorm, div)
         t_next = (k + 1).astype(dtype) * h
-        ahead = (_ref_value_and_derivative(ref_c, t_next), plant_mod.disturbances(t_next, h, cfg.substeps, plant))
+        ahead = (references.split_value_and_derivative(ref_c, t_next), plant_mod.disturbances(t_next, h, cfg.substeps, plant))
         return (xs_next, css_next, acc, div_new, *ahead), out
 
     if cfg.remat:

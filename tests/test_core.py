@@ -169,6 +169,12 @@ def test_reference_ramp_starts_at_rest_and_derivative_is_exact():
         _, dd = references.value_and_derivative(r, jnp.array(tt))
         fd = (references.value(r, tt + 1e-6) - references.value(r, tt - 1e-6)) / 2e-6
         assert float(dd) == pytest.approx(float(fd), rel=1e-6)
+    # the hand-written derivative equals forward-mode AD of the value, in the ramp and after it
+    mix = references.make_ref([2.0, 0.5], [3.0, 0.7], [0.3, 1.0], chirp=(0.4, 0.1, 1.0, 5.0),
+                              moves=[(0.2, 1.5, 1.0), (1.0, 0.4, -0.5)], offset=0.1, ramp=0.8)
+    for tt in (0.0, 0.35, 0.9, 1.3, 4.0):
+        ad = jax.jvp(lambda s: references.value(mix, s), (jnp.array(tt),), (jnp.array(1.0),))[1]
+        assert float(references.value_and_derivative(mix, jnp.array(tt))[1]) == pytest.approx(float(ad), rel=1e-12, abs=1e-14)
     p2p = references.point_to_point([(0.5, 1.0, 3.0)])
     assert float(references.value(p2p, 10.0)) == pytest.approx(3.0)
 
