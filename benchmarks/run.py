@@ -440,6 +440,10 @@ def summarise(recs):
     if f:
         t["anfc_f32_B4096_steps_per_second"] = {"target": 1e7, "value": f[0]["steps_per_second"], "devices": 1,
                                                  "hit": f[0]["steps_per_second"] >= 1e7}
+    f64 = _find(recs, section="forward", controller="anfc", dtype="float64", batch=512)
+    if f64:  # SPEC §7: "a vmapped float64 forward rollout ran ≈ 2.8e6 steps/s at batch 512": a floor to beat
+        t["anfc_f64_B512_vs_spec_floor"] = {"target": 2.8e6, "value": f64[0]["steps_per_second"],
+                                             "hit": f64[0]["steps_per_second"] >= 2.8e6}
     if d:
         best = max(d, key=lambda r: r["steps_per_second"])
         t["anfc_f32_B4096_steps_per_second_best_devices"] = {"target": 1e7, "value": best["steps_per_second"],
