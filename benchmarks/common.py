@@ -69,7 +69,22 @@ def environment() -> dict:
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "x64": bool(jax.config.jax_enable_x64),
         "loadavg": list(os.getloadavg()),
+        **_git(),
     }
+
+
+def _git() -> dict:
+    """Commit of the measured code, and the core files changed since (a shared working tree)."""
+    import subprocess
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--", "anfc_jax"], capture_output=True,
+                               text=True, check=True).stdout.split("\n")
+        return {"git_commit": head, "git_uncommitted_core": [l[3:] for l in dirty if l.strip()]}
+    except (OSError, subprocess.CalledProcessError):
+        return {}
 
 
 def _cpu_model() -> str:
