@@ -481,7 +481,9 @@ def summarise(recs):
 
 def table(env, recs, summary) -> str:
     L = [f"jax {env['jax']} / jaxlib {env['jaxlib']}, {env['platform']} '{env['device']}' ×{env['device_count']}, "
-         f"{env['cpu_count']} cores ({env['cpu_model']}), XLA_FLAGS='{env['xla_flags']}', load avg {env['loadavg'][0]:.1f}",
+         f"{env['cpu_count']} cores ({env['cpu_model']}), XLA_FLAGS='{env['xla_flags']}', load avg {env['loadavg'][0]:.1f}, "
+         f"commit {env.get('git_commit', '?')}" + (f" + uncommitted {', '.join(env['git_uncommitted_core'])}"
+                                                  if env.get("git_uncommitted_core") else ""),
          ""]
     L.append("| section | impl | controller | dtype | B | T | N | dev | seconds | steps/s | compile s |")
     L.append("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
