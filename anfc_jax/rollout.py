@@ -70,27 +70,58 @@ def _join_state(cs):
     return cs
 
 
-def _scan_rollout(controller: Controller, cfg: SimConfig, params, plant: PlantParams, ref,
-                  spec: FunnelParams, x0):
+class LoopCarry(NamedTuple):
+    """State of the closed loop between samples (component-wise, see above)."""
+
+    xs: tuple  # plant state (x1, x2, x3, x4) at t_k
+    cs: Any  # controller state, split by _split_state
+    div: Any  # bool, diverged at or before t_k
+    ref: tuple  # (x_d, ẋ_d) at t_k
+    dist: Any  # plant disturbances over [t_k, t_k+1]
+
+
+class StepOut(NamedTuple):
+    """What one sample produced (all finite)."""
+
+    t: Any
+    x: Any  # (4,) plant state at t_k
+    xd: Any
+    xd_dot: Any
+    u: Any  # torque applied over [t_k, t_k+1)
+    u_cmd: Any  # torque commanded
+    e: Any  # (4,) error surfaces
+    wnorm: Any  # (2,)
+    div: Any  # diverged at or before t_k
+    div_new: Any  # diverged at or before t_k+1
+
+
+def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0):
+    """``(carry0, step)`` of the closed loop; ``step(params, carry, k) -> (carry, StepOut)``.
+
+    The one per-sample step that every scan over the loop uses (``_scan_rollout`` here, the
+    loss-accumulating scan of ``tuning.sim``): reference, controller, torque limit, plant RK4,
+    divergence check and freeze. ``params`` of the step may differ from those of the initial
+    state (e.g. wrapped for a gradient guard).
+    """
+    ctrl = get_controller(controller) if isinstance(controller, str) else controller
     dtype = jnp.result_type(x0)
     h = cfg.h
-    n = cfg.n_steps
     t0 = jnp.zeros((), dtype)
     ref_c = references.split(ref)
     xd0, xdd0 = references.split_value_and_derivative(ref_c, t0)
-    cstate0 = controller.init(params, Measurement(t0, x0, xd0, xdd0, plant.u_max), cfg)
-    carry0 = (plant_mod.unstack(x0), _split_state(cstate0), metrics.acc_init(dtype), jnp.zeros((), bool),
-              (xd0, xdd0), plant_mod.disturbances(t0, h, cfg.substeps, plant))
+    cstate0 = ctrl.init(params, Measurement(t0, x0, xd0, xdd0, plant.u_max), cfg)
+    carry0 = LoopCarry(plant_mod.unstack(x0), _split_state(cstate0), jnp.zeros((), bool), (xd0, xdd0),
+                       plant_mod.disturbances(t0, h, cfg.substeps, plant))
 
-    def body(carry, k):
+    def step(p, carry: LoopCarry, k):
         # x_d(t_k) and the plant disturbances over [t_k, t_k+1] arrive in the carry, computed
         # by the previous sample: a carried value is materialised once, where a value computed
         # here is copied by XLA into every fusion that reads it (the sines once per run)
-        xs, css, acc, div, (xd, xd_dot), dist = carry
+        xs, css, div, (xd, xd_dot), dist = carry
         x, cs = jnp.stack(xs, axis=-1), _join_state(css)
         t = k.astype(dtype) * h
         meas = Measurement(t, x, xd, xd_dot, plant.u_max)
-        cs_new, u_cmd, info = controller.step(params, cs, meas, cfg)
+        cs_new, u_cmd, info = ctrl.step(p, cs, meas, cfg)
         u = plant_mod.saturate(u_cmd, plant)
         xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist))
         css_new = _split_state(cs_new)
@@ -100,24 +131,34 @@ def _scan_rollout(controller: Controller, cfg: SimConfig, params, plant: PlantPa
         freeze = lambda a, b: jnp.where(div_new, a, b)
         xs_next = jax.tree_util.tree_map(freeze, xs, xs_new)
         css_next = jax.tree_util.tree_map(freeze, css, css_new)
-        # a frozen (diverged) loop reports its last good values, never NaN or inf
-        e = jnp.where(jnp.isfinite(info.e), info.e, 0.0)
-        u_rec = jnp.where(jnp.isfinite(u), u, 0.0)
-        F = funnel.boundary(t, spec.phi0, spec.phiinf, spec.a).F
-        viol, depth = funnel.violation(e, F)
-        acc = metrics.acc_update(acc, t, t >= cfg.transient, e, viol, depth, u_rec, div_new, h)
-        out = None
-        if cfg.record:
-            u_cmd_rec = jnp.where(jnp.isfinite(u_cmd), u_cmd, 0.0)
-            out = Record(t, x, xd, xd_dot, u_rec, u_cmd_rec, e, F, viol, info.wnorm, div)
         t_next = (k + 1).astype(dtype) * h
-        ahead = (references.split_value_and_derivative(ref_c, t_next), plant_mod.disturbances(t_next, h, cfg.substeps, plant))
-        return (xs_next, css_next, acc, div_new, *ahead), out
+        nxt = LoopCarry(xs_next, css_next, div_new, references.split_value_and_derivative(ref_c, t_next),
+                        plant_mod.disturbances(t_next, h, cfg.substeps, plant))
+        # a frozen (diverged) loop reports its last good values, never NaN or inf
+        fin = lambda v: jnp.where(jnp.isfinite(v), v, 0.0)
+        return nxt, StepOut(t, x, xd, xd_dot, fin(u), fin(u_cmd), fin(info.e), info.wnorm, div, div_new)
+
+    return carry0, step
+
+
+def _scan_rollout(controller: Controller, cfg: SimConfig, params, plant: PlantParams, ref,
+                  spec: FunnelParams, x0):
+    carry0, step = closed_loop(controller, cfg, params, plant, ref, x0)
+
+    def body(carry, k):
+        lc, acc = carry
+        lc, o = step(params, lc, k)
+        F = funnel.boundary(o.t, spec.phi0, spec.phiinf, spec.a).F
+        viol, depth = funnel.violation(o.e, F)
+        acc = metrics.acc_update(acc, o.t, o.t >= cfg.transient, o.e, viol, depth, o.u, o.div_new, cfg.h)
+        rec = Record(o.t, o.x, o.xd, o.xd_dot, o.u, o.u_cmd, o.e, F, viol, o.wnorm, o.div) if cfg.record else None
+        return (lc, acc), rec
 
     if cfg.remat:
         body = jax.checkpoint(body)
-    (x_fin, _, acc, div, _, _), rec = jax.lax.scan(body, carry0, jnp.arange(n), unroll=cfg.unroll)
-    return Result(rec, metrics.acc_finish(acc, div), div, jnp.stack(x_fin, axis=-1))
+    (lc, acc), rec = jax.lax.scan(body, (carry0, metrics.acc_init(jnp.result_type(x0))),
+                                  jnp.arange(cfg.n_steps), unroll=cfg.unroll)
+    return Result(rec, metrics.acc_finish(acc, lc.div), lc.div, jnp.stack(lc.xs, axis=-1))
 
 
 @functools.lru_cache(maxsize=64)
