@@ -7,7 +7,6 @@ Every bad input raises ValueError before anything is written (one line, exit sta
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -108,14 +107,23 @@ def cmd_compare(args) -> int:
     chunk = batch.prepare(args.out, "compare", compare.config_dict(r), args.chunk, cfg.n, args.resume)
     _log(f"anfc compare: N={cfg.n}, 3 controllers, chunk {chunk}, horizon {r.horizon:g} s, "
          f"{args.dtype}, {_device_line()}")
+    return _run_and_write(args, compare.study(r), chunk, lambda rows: compare.markdown_table(
+        compare.write_outputs(r, rows, args.out, worst_k=args.worst, figures=not args.no_figures)))
+
+
+def _run_and_write(args, study, chunk: int, write) -> int:
+    """Run the missing chunks of a study, then (process 0 only) write the outputs, the timing
+    and print the summary table that ``write(rows)`` returns."""
+    from . import batch
+
     t0 = time.time()
-    rows = batch.run_study(compare.study(r), args.out, chunk, progress=not args.no_progress, log=_log)
+    rows = batch.run_study(study, args.out, chunk, progress=not args.no_progress, log=_log)
     t_runs = time.time() - t0
     if _not_writer():
         return 0
-    summary = compare.write_outputs(r, rows, args.out, worst_k=args.worst, figures=not args.no_figures)
+    table = write(rows)
     _write_timing(args.out, t_runs, time.time() - t0, chunk)
-    print(compare.markdown_table(summary))
+    print(table)
     _log(f"wrote {len(rows)} rows to {os.path.join(args.out, 'runs.csv')} ({t_runs:.1f} s of runs)")
     return 0
 
@@ -141,16 +149,8 @@ def cmd_sweep(args) -> int:
     chunk = batch.prepare(args.out, "sweep", sweep.config_dict(r), args.chunk, r.n_cases, args.resume)
     _log(f"anfc sweep: {len(r.points)} points × {sw.n_refs} references × {len(sw.controllers)} controllers, "
          f"chunk {chunk}, horizon {r.horizon:g} s, {args.dtype}, {_device_line()}")
-    t0 = time.time()
-    rows = batch.run_study(sweep.study(r), args.out, chunk, progress=not args.no_progress, log=_log)
-    t_runs = time.time() - t0
-    if _not_writer():
-        return 0
-    summary = sweep.write_outputs(r, rows, args.out, figures=not args.no_figures)
-    _write_timing(args.out, t_runs, time.time() - t0, chunk)
-    print(sweep.markdown_table(r, summary))
-    _log(f"wrote {len(rows)} rows to {os.path.join(args.out, 'runs.csv')} ({t_runs:.1f} s of runs)")
-    return 0
+    return _run_and_write(args, sweep.study(r), chunk, lambda rows: sweep.markdown_table(
+        r, sweep.write_outputs(r, rows, args.out, figures=not args.no_figures)))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,7 +17,6 @@ import numpy as np
 
 from . import __version__, batch, families, plant_draws, presets
 from .params import CONTROLLERS, validate_sim
-from .presets import Preset
 
 META_COLUMNS = ("case", "family", "plant_kind", "J_m", "J_l", "b_m", "b_l", "k", "alpha", "deadzone",
                 "dl_step", "dl_t_step")
@@ -65,23 +64,32 @@ def resolve(c: CompareConfig) -> Resolved:
     plant_draws.check_variation(c.variation_pct)
     if isinstance(c.seed, bool) or not isinstance(c.seed, int) or c.seed < 0:
         raise ValueError(f"--seed must be an integer >= 0, got {c.seed!r}")
+    loaded, sims, horizon = load_presets(c.presets, "--preset-{ctl}", c.horizon, c.transient,
+                                         "sim (--horizon/--transient)")
+    ramp = float(loaded["anfc"].ramp if c.ramp is None else c.ramp)
+    if not (np.isfinite(ramp) and ramp >= 0):
+        raise ValueError(f"--ramp must be >= 0 (0 = raw references), got {ramp!r}")
+    return Resolved(c, loaded, sims, horizon, ramp)
+
+
+def load_presets(sources, label: str, horizon, transient, where: str):
+    """(presets, SimConfigs, horizon) of the three controllers. All share the ANFC preset's
+    sample time, substeps, horizon and divergence rule; each keeps its own gain form and
+    recovery switch. label names a source in errors ("{ctl}" is replaced)."""
     loaded = {}
-    for ctl, src in zip(CONTROLLERS, c.presets):
+    for ctl, src in zip(CONTROLLERS, sources):
         try:
             loaded[ctl] = presets.load(src)
         except ValueError as exc:
-            raise ValueError(f"--preset-{ctl}: {exc}") from None
+            raise ValueError(f"{label.format(ctl=ctl)}: {exc}") from None
     a = loaded["anfc"]
-    horizon = float(a.sim.horizon if c.horizon is None else c.horizon)
-    transient = min(a.sim.transient, horizon / 2) if c.transient is None else float(c.transient)
-    ramp = float(a.ramp if c.ramp is None else c.ramp)
-    if not (np.isfinite(ramp) and ramp >= 0):
-        raise ValueError(f"--ramp must be >= 0 (0 = raw references), got {ramp!r}")
+    horizon = float(a.sim.horizon if horizon is None else horizon)
+    transient = min(a.sim.transient, horizon / 2) if transient is None else float(transient)
     base = a.sim.replace(horizon=horizon, transient=transient, record=False)
-    validate_sim(base, "sim (--horizon/--transient)")
+    validate_sim(base, where)
     sims = {ctl: base.replace(gain_form=loaded[ctl].sim.gain_form, recovery=loaded[ctl].sim.recovery)
             for ctl in CONTROLLERS}
-    return Resolved(c, loaded, sims, horizon, ramp)
+    return loaded, sims, horizon
 
 
 def config_dict(r: Resolved) -> dict:

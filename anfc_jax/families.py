@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import references
+from .cliutil import check_names
 from .references import RefParams
 
 FAMILIES = ("sine", "multisine", "p2p", "chirp", "bandlimited")
@@ -40,15 +41,7 @@ GRID_DT = 2e-3  # s, grid on which peak speed and acceleration are measured
 
 
 def check_families(names: Sequence[str]) -> tuple:
-    names = tuple(names)
-    if not names:
-        raise ValueError(f"families: give at least one of {list(FAMILIES)}")
-    for f in names:
-        if f not in FAMILIES:
-            raise ValueError(f"unknown reference family {f!r}; choose from {list(FAMILIES)}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"families: each family at most once, got {list(names)}")
-    return names
+    return check_names("families", "reference family", names, FAMILIES)
 
 
 def _loguniform(rng, lo, hi, size=None):

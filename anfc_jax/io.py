@@ -11,6 +11,17 @@ def _tmp(path: str) -> str:
     return f"{path}.tmp{os.getpid()}"
 
 
+def read_text(path: str, what: str) -> str:
+    """The UTF-8 text of a user's file, or ValueError("cannot read <what> 'path': reason")."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read().decode("utf-8")
+    except OSError as exc:
+        raise ValueError(f"cannot read {what} {path!r}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"cannot read {what} {path!r}: not UTF-8 text") from None
+
+
 def write_text(path: str, text: str) -> None:
     tmp = _tmp(path)
     with open(tmp, "w") as fh:

@@ -17,6 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .cliutil import check_names
 from .params import PlantParams, validate_plant
 
 PLANT_KINDS = ("nominal", "perturbed", "deadzone", "disturbance")
@@ -26,15 +27,7 @@ DIST_TIME = (0.3, 0.7)  # fraction of the horizon
 
 
 def check_kinds(kinds: Sequence[str]) -> tuple:
-    kinds = tuple(kinds)
-    if not kinds:
-        raise ValueError(f"plants: give at least one of {list(PLANT_KINDS)}")
-    for k in kinds:
-        if k not in PLANT_KINDS:
-            raise ValueError(f"unknown plant draw {k!r}; choose from {list(PLANT_KINDS)}")
-    if len(set(kinds)) != len(kinds):
-        raise ValueError(f"plants: each kind at most once, got {list(kinds)}")
-    return kinds
+    return check_names("plants", "plant draw", kinds, PLANT_KINDS)
 
 
 def check_variation(pct: float) -> float:

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from . import io
 from .esn import make_esn
 from .params import (DSCParams, FunnelParams, ModelParams, PIDParams, PlantParams, SimConfig,
                      validate_dsc, validate_pid, validate_plant, validate_sim)
@@ -294,12 +295,7 @@ def from_toml(text: str, source: str = "<string>") -> Preset:
 
 
 def from_toml_file(path: str) -> Preset:
-    try:
-        with open(path, "rb") as fh:
-            text = fh.read().decode("utf-8")
-    except OSError as exc:
-        raise ValueError(f"cannot read preset file {path!r}: {exc.strerror}") from None
-    return from_toml(text, path)
+    return from_toml(io.read_text(path, "preset file"), path)
 
 
 def _toml_value(v: Any) -> str:

@@ -41,9 +41,9 @@ from typing import Optional
 
 import numpy as np
 
-from . import __version__, batch, compare, families, plant_draws, presets
-from .params import CONTROLLERS, ModelParams, PIDParams, PlantParams, validate_sim
-from .presets import DSCSpec, Preset
+from . import __version__, batch, compare, families, io, plant_draws, presets
+from .params import CONTROLLERS, ModelParams, PIDParams, PlantParams
+from .presets import DSCSpec
 
 TOP_KEYS = ("mode", "samples", "seed", "controllers", "n_refs", "families", "plants", "plant_variation",
             "horizon", "transient", "preset", "preset_anfc", "preset_anc", "preset_pid", "metric", "params")
@@ -240,11 +240,7 @@ def from_dict(d: dict) -> Sweep:
 
 
 def load(path: str) -> Sweep:
-    try:
-        with open(path, "rb") as fh:
-            text = fh.read().decode("utf-8")
-    except OSError as exc:
-        raise ValueError(f"cannot read sweep config {path!r}: {exc.strerror}") from None
+    text = io.read_text(path, "sweep config")
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -329,21 +325,11 @@ class Resolved:
 
 
 def resolve(sw: Sweep, dtype: str = "float64") -> Resolved:
-    base = {}
-    for ctl, src in zip(CONTROLLERS, sw.presets):
-        try:
-            base[ctl] = presets.load(src)
-        except ValueError as exc:
-            raise ValueError(f"sweep config preset_{ctl}: {exc}") from None
-    a = base["anfc"]
-    horizon = float(a.sim.horizon if sw.horizon is None else sw.horizon)
-    transient = min(a.sim.transient, horizon / 2) if sw.transient is None else sw.transient
-    sim = a.sim.replace(horizon=horizon, transient=transient, record=False)
-    validate_sim(sim, "sweep config (horizon/transient)")
-    sims = {c: sim.replace(gain_form=base[c].sim.gain_form, recovery=base[c].sim.recovery) for c in CONTROLLERS}
+    base, sims, horizon = compare.load_presets(sw.presets, "sweep config preset_{ctl}", sw.horizon,
+                                               sw.transient, "sweep config (horizon/transient)")
     pts = points(sw)
     pp = tuple(apply(base, sw, v) for v in pts)
-    return Resolved(sw, base, pts, pp, sims, horizon, float(a.ramp), dtype)
+    return Resolved(sw, base, pts, pp, sims, horizon, float(base["anfc"].ramp), dtype)
 
 
 def config_dict(r: Resolved) -> dict:

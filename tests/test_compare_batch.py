@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from anfc_jax import batch, families, plant_draws, presets
+from anfc_jax import batch
 
 ARGS = ["compare", "--n", "12", "--chunk", "4", "--horizon", "0.4", "--seed", "3",
         "--families", "sine,p2p,chirp", "--plants", "nominal,perturbed", "--no-figures", "--no-progress"]
