@@ -12,6 +12,7 @@ import sys
 import time
 
 from . import families, plant_draws
+from .cliutil import Parser
 
 PROG = "anfc"
 
@@ -65,13 +66,6 @@ def register(subparsers) -> None:
     s.add_argument("--config", required=True, help="sweep TOML file")
     _common(s)
     s.set_defaults(func=cmd_sweep)
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse errors (unknown flags, bad ints) become ValueError: one line, exit 2 via guarded."""
-
-    def error(self, message):
-        raise ValueError(message)
 
 
 def _log(msg: str) -> None:
@@ -154,8 +148,8 @@ def cmd_sweep(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="anfc batch commands (compare, sweep)")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = Parser(prog=PROG, description="anfc batch commands (compare, sweep)")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     register(sub)
     return p
 

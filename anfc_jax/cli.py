@@ -231,14 +231,9 @@ def cmd_presets(args) -> int:
     return 0
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse errors: one line, exit 2
-        raise ValueError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="anfc", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    ap = cliutil.Parser(prog="anfc", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=cliutil.Parser)
 
     def common(p, out_default):
         p.add_argument("--preset", default="default", help="preset name or path of a preset TOML (default: default)")

@@ -1,12 +1,20 @@
 """Shared CLI behaviour: bad input prints one line and exits with status 2."""
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 
 
 class UsageError(ValueError):
     """Bad input detected by a CLI (same handling as ValueError)."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse whose own errors raise UsageError, so ``guarded`` prints one line, exit 2."""
+
+    def error(self, message):
+        raise UsageError(message)
 
 
 def guarded(prog: str, fn, argv=None) -> int:

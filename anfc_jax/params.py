@@ -128,10 +128,6 @@ class SimConfig:
         return dataclasses.replace(self, **kw)
 
 
-def funnel_of(p: DSCParams) -> FunnelParams:
-    return FunnelParams(p.phi0, p.phiinf, p.a)
-
-
 # ----------------------------------------------------------------------------- validation
 
 def _finite(name: str, value) -> None:

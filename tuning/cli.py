@@ -19,11 +19,6 @@ from .run import TuneConfig
 PROG = "anfc-tune"
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse's own errors: one line, exit 2, via guarded
-        raise cliutil.UsageError(message)
-
-
 def _int(s):
     try:
         return int(s)
@@ -43,7 +38,7 @@ def _float(s):
 
 def build_parser() -> argparse.ArgumentParser:
     d = TuneConfig()
-    p = _Parser(prog=PROG, description="Tune ANFC/ANC/PID parameters by gradient descent through the "
+    p = cliutil.Parser(prog=PROG, description="Tune ANFC/ANC/PID parameters by gradient descent through the "
                                        "differentiable closed loop (optax), with a CMA-ES baseline.")
     a = p.add_argument
     a("--preset", default=d.preset, help="preset name or TOML path (default: %(default)s)")
