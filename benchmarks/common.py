@@ -21,7 +21,7 @@ RECORD_KEYS = ("section", "impl", "controller", "dtype", "batch", "steps", "rese
 
 def sine_batch(B: int, ramp: float, seed: int = 0):
     """B ramped sine references, amplitude 5-9 rad, period 3-6 s (all feasible, none diverges)."""
-    from anfc_jax import references
+    from anfc_jax.sim import references
     rng = np.random.default_rng(seed)
     amps, periods = rng.uniform(5.0, 9.0, B), rng.uniform(3.0, 6.0, B)
     return references.stack([references.sine(float(a), float(P), ramp=ramp) for a, P in zip(amps, periods)])

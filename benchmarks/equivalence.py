@@ -52,8 +52,9 @@ def main(argv=None):
     o_plant = importlib.import_module("anfc_orig.plant")
     o_ref = importlib.import_module("anfc_orig.references")
     o_ro = importlib.import_module("anfc_orig.rollout")
-    from anfc_jax import controllers as n_ctrl, plant as n_plant, presets, references as n_ref
-    n_ro = importlib.import_module("anfc_jax.rollout")
+    from anfc_jax.config import presets
+    from anfc_jax.sim import controllers as n_ctrl, plant as n_plant, references as n_ref
+    n_ro = importlib.import_module("anfc_jax.sim.rollout")
     P = presets.get("default")
     cfg = P.sim.replace(horizon=a.horizon)
     worst = {}

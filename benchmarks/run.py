@@ -115,7 +115,7 @@ def _setup(dtype):
 
 def _forward_fn(controller, cfg):
     import jax
-    from anfc_jax.rollout import make_rollout
+    from anfc_jax.sim.rollout import make_rollout
     return jax.jit(jax.vmap(make_rollout(controller, cfg), in_axes=(None, None, 0, None, None)))
 
 
@@ -123,7 +123,7 @@ def _forward_args(preset, controller, B, dtype):
     """Inputs of the jitted rollout; the reference trimmed of its empty slots as rollout() and
     batch_rollout() do (the NumPy baseline gets the same trimmed reference)."""
     import jax.numpy as jnp
-    from anfc_jax.rollout import trim_reference
+    from anfc_jax.sim.rollout import trim_reference
     from common import cast, sine_batch
     ref = trim_reference(sine_batch(B, preset.ramp))
     return (cast(preset.params(controller), dtype), cast(preset.plant, dtype), cast(ref, dtype),
@@ -158,7 +158,7 @@ def _repeats(B, T):
 
 def worker_forward(cfg, dtype):
     _setup(dtype)
-    from anfc_jax import presets
+    from anfc_jax.config import presets
     preset = presets.get("default")
     for run in cfg["runs"]:
         if run["dtype"] != dtype:
@@ -171,7 +171,7 @@ def worker_forward(cfg, dtype):
 def worker_reservoir(cfg, dtype):
     import dataclasses
     _setup(dtype)
-    from anfc_jax import presets
+    from anfc_jax.config import presets
     base = presets.get("default")
     for n in cfg["sizes"]:
         preset = base.replace(esn=dataclasses.replace(base.esn, n=n))
@@ -182,7 +182,7 @@ def worker_reservoir(cfg, dtype):
 def worker_devices(cfg, dtype):
     jax = _setup(dtype)
     from jax.sharding import NamedSharding, PartitionSpec as P
-    from anfc_jax import presets
+    from anfc_jax.config import presets
     preset = presets.get("default")
     D = len(jax.devices())
     import numpy as np
@@ -203,8 +203,8 @@ def worker_grad(cfg, dtype):
     """One (T, remat) point: value_and_grad of the mean RMS tracking error w.r.t. every ANFC parameter."""
     jax = _setup(dtype)
     import jax.numpy as jnp
-    from anfc_jax import presets
-    from anfc_jax.rollout import make_rollout
+    from anfc_jax.config import presets
+    from anfc_jax.sim.rollout import make_rollout
     from common import jax_sync, memory_analysis, peak_rss_bytes, record, reset_peak_rss, rss_hwm_bytes, time_calls
     preset = presets.get("default")
     B, T, remat = cfg["batch"], cfg["T"], cfg["remat"]
@@ -254,7 +254,7 @@ def _numpy_inputs(preset, controller, B, dtype):
     import numpy_ref as nr
     from common import sine_batch
     dt = np.dtype(dtype).type
-    from anfc_jax.rollout import trim_reference
+    from anfc_jax.sim.rollout import trim_reference
     return (nr.to_numpy(preset.params(controller), dt), nr.to_numpy(preset.plant, dt),
             nr.to_numpy(trim_reference(sine_batch(B, preset.ramp)), dt), nr.to_numpy(preset.spec, dt))
 
@@ -264,8 +264,9 @@ def worker_check(cfg, dtype):
     _setup("float64")
     import numpy as np
     import numpy_ref as nr
-    from anfc_jax import presets, references
-    from anfc_jax.rollout import batch_rollout
+    from anfc_jax.config import presets
+    from anfc_jax.sim import references
+    from anfc_jax.sim.rollout import batch_rollout
     from common import record, sine_batch
     preset = presets.get("default")
     sim = preset.sim.replace(horizon=cfg["horizon"])
@@ -296,7 +297,7 @@ def worker_check(cfg, dtype):
 
 def worker_numpy(cfg, dtype):
     import numpy_ref as nr
-    from anfc_jax import presets
+    from anfc_jax.config import presets
     from common import record, time_calls
     preset = presets.get("default")
     sim = preset.sim
@@ -324,7 +325,7 @@ def worker_original(cfg, dtype):
     import tempfile
     jax = _setup(dtype)
     import jax.numpy as jnp
-    from anfc_jax import presets
+    from anfc_jax.config import presets
     from common import cast, jax_sync, record, sine_batch, time_calls
     tmp = tempfile.mkdtemp(prefix="anfc_orig_")
     arch = subprocess.run(["git", "-C", ROOT, "archive", cfg["commit"], "anfc_jax"], stdout=subprocess.PIPE, check=True).stdout

@@ -9,8 +9,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(
 
 import numpy_ref as nr  # noqa: E402
 
-from anfc_jax import presets, references  # noqa: E402
-from anfc_jax.rollout import batch_rollout  # noqa: E402
+from anfc_jax.config import presets  # noqa: E402
+from anfc_jax.sim import references  # noqa: E402
+from anfc_jax.sim.rollout import batch_rollout  # noqa: E402
 
 
 @pytest.mark.parametrize("controller", ["anfc", "anc"])

@@ -8,7 +8,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from anfc_jax import cli, presets
+from anfc_jax import cli
+from anfc_jax.config import presets
 
 
 def test_reproduce_writes_figures_and_table(tmp_path, capsys):

@@ -5,9 +5,11 @@ import os
 import numpy as np
 import pytest
 
-from anfc_jax import batch, batch_cli, compare, families, plant_draws, presets
-from anfc_jax.params import PlantParams
-from anfc_jax.rollout import rollout
+from anfc_jax.cli import batch as batch_cli
+from anfc_jax.config import presets
+from anfc_jax.experiments import batch, compare, families, plant_draws
+from anfc_jax.sim.params import PlantParams
+from anfc_jax.sim.rollout import rollout
 
 
 # ----------------------------------------------------------------------------- plant draws

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from anfc_jax import batch
+from anfc_jax.experiments import batch
 
 ARGS = ["compare", "--n", "12", "--chunk", "4", "--horizon", "0.4", "--seed", "3",
         "--families", "sine,p2p,chirp", "--plants", "nominal,perturbed", "--no-figures", "--no-progress"]
@@ -29,7 +29,7 @@ def env(tmp_path_factory):
 
 
 def _cli(args, env, **kw):
-    return [sys.executable, "-m", "anfc_jax.batch_cli", *args]
+    return [sys.executable, "-m", "anfc_jax.cli", *args]
 
 
 def test_sigkill_then_resume_gives_identical_rows(tmp_path, env):
@@ -71,7 +71,8 @@ import json, sys
 import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
-from anfc_jax import batch, families, plant_draws, presets
+from anfc_jax.config import presets
+from anfc_jax.experiments import batch, families, plant_draws
 assert len(jax.devices()) == int(sys.argv[1]), jax.devices()
 p = presets.load("default")
 cfg = p.sim.replace(horizon=0.3, transient=0.1, record=False)

@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from anfc_jax import ctd, esn, funnel, plant, presets, references
-from anfc_jax.params import PlantParams
-from anfc_jax.rollout import rollout
+from anfc_jax.config import presets
+from anfc_jax.sim import ctd, esn, funnel, plant, references
+from anfc_jax.sim.params import PlantParams
+from anfc_jax.sim.rollout import rollout
 
 
 @pytest.fixture(scope="module")
@@ -306,7 +307,7 @@ def test_bad_config_names_the_field(d, field):
 
 
 def test_initial_error_outside_funnel_is_rejected(default):
-    from anfc_jax.rollout import check_initial_errors
+    from anfc_jax.sim.rollout import check_initial_errors
 
     with pytest.raises(ValueError, match=r"e1\(0\).*phiinf\[0\]"):
         check_initial_errors(default.params("anfc"), references.sine(7.0, 4.0, ramp=1.0), default.sim,

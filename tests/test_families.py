@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from anfc_jax import families, references
+from anfc_jax.experiments import families
+from anfc_jax.sim import references
 
 
 def _one(refs, i):

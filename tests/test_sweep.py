@@ -5,8 +5,10 @@ import os
 import numpy as np
 import pytest
 
-from anfc_jax import batch, batch_cli, families, presets, sweep
-from anfc_jax.rollout import rollout
+from anfc_jax.cli import batch as batch_cli
+from anfc_jax.config import presets
+from anfc_jax.experiments import batch, families, sweep
+from anfc_jax.sim.rollout import rollout
 
 
 def _sw(params, **top):

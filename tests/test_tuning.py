@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from anfc_jax import presets
+from anfc_jax.config import presets
 from tuning import cascade, cli, loss as loss_mod, optimize, problem, run, space as space_mod
 
-_rollout = sys.modules["anfc_jax.rollout"]
+from anfc_jax.sim import rollout as _rollout
 
 H = 0.3  # s: short horizon for everything that compiles a gradient
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from anfc_jax import cliutil
+from anfc_jax.cli import common as cliutil
 
 from .run import TuneConfig
 

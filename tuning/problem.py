@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax import references
-from anfc_jax.params import FunnelParams, PlantParams, SimConfig
+from anfc_jax.sim import references
+from anfc_jax.sim.params import FunnelParams, PlantParams, SimConfig
 
 from . import loss as loss_mod
 from . import sim

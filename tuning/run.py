@@ -26,13 +26,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax import io, presets, references
-from anfc_jax.params import FunnelParams, PIDParams
+from anfc_jax import io
+from anfc_jax.config import presets
+from anfc_jax.sim import references
+from anfc_jax.sim.params import FunnelParams, PIDParams
 
 from . import cascade, optimize, problem, space as space_mod
 from .loss import LossConfig, parse_weights
 
-_rollout = sys.modules["anfc_jax.rollout"]
+from anfc_jax.sim import rollout as _rollout
 
 CHECKPOINT = "checkpoint.npz"
 

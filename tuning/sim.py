@@ -27,9 +27,9 @@ import math
 import jax
 import jax.numpy as jnp
 
-from anfc_jax import funnel
-from anfc_jax.params import SimConfig
-from anfc_jax.rollout import closed_loop
+from anfc_jax.sim import funnel
+from anfc_jax.sim.params import SimConfig
+from anfc_jax.sim.rollout import closed_loop
 
 from . import loss as loss_mod
 

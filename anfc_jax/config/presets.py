@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from . import io
-from .esn import make_esn
-from .params import (DSCParams, FunnelParams, ModelParams, PIDParams, PlantParams, SimConfig,
+from .. import io
+from ..sim import controllers
+from ..sim.params import (FunnelParams, ModelParams, PIDParams, PlantParams, SimConfig,
                      validate_dsc, validate_pid, validate_plant, validate_sim)
 
 
@@ -60,24 +60,9 @@ class Preset:
     ramp: float = 1.0  # s, reference ramp-in (0 = raw references)
 
     # ---- objects the simulator takes
-    def dsc_params(self, which: str = "anfc") -> DSCParams:
-        s = self.anfc if which == "anfc" else self.anc
-        e = self.esn
-        esn = make_esn(e.n, e.seed, e.rho, e.input_gain, e.input_scale, e.C, e.leak)
-        # ANC has no funnel; it carries the ANFC funnel only so both share one pytree type
-        f = self.anfc
-        return DSCParams(
-            k=np.array(s.k, float), lam=np.array(s.lam, float), m=np.array(s.m, float),
-            phi0=np.array(f.phi0, float), phiinf=np.array(f.phiinf, float), a=np.array(f.a, float),
-            gamma=np.array(s.gamma, float), sigma=np.array(s.sigma, float),
-            rec_eps=float(f.rec_eps), rec_tau=float(f.rec_tau), esn=esn, model=self.model)
-
     def params(self, controller: str):
-        if controller == "pid":
-            return self.pid
-        if controller in ("anfc", "anc"):
-            return self.dsc_params(controller)
-        raise ValueError(f"controller must be one of ['anc', 'anfc', 'pid'], got {controller!r}")
+        """The parameter pytree of a registered controller."""
+        return controllers.get(controller).from_preset(self)
 
     @property
     def spec(self) -> FunnelParams:
@@ -91,58 +76,15 @@ class Preset:
     def validate(self) -> "Preset":
         validate_sim(self.sim)
         validate_plant(self.plant)
-        validate_dsc(self.dsc_params("anfc"), "anfc")
-        validate_dsc(self.dsc_params("anc"), "anc")
+        validate_dsc(self.params("anfc"), "anfc")
+        validate_dsc(self.params("anc"), "anc")
         validate_pid(self.pid)
         if not (math.isfinite(self.ramp) and self.ramp >= 0):
             raise ValueError(f"sim.ramp must be >= 0 (0 = raw references), got {self.ramp!r}")
         return self
 
 
-# ------------------------------------------------------------------------------ built-ins
-
-_PAPER_LAM = ((1.5, 12.0, 15.0, 8.0),) * 4
-_PHI_INF = (0.028, 2.0, 0.2, 20.0)
-_OMEGA = (20.0, 60.0, 150.0, 400.0)
-_WORK_LAM = ((15.0, 120.0, 1500.0, 800.0),) * 4
-
-
-def _paper() -> Preset:
-    return Preset(
-        name="paper",
-        description="The paper's printed values (Section IV.B); diverges on a faithful 1 kHz simulation",
-        sim=SimConfig(gain_form="paper"),
-        plant=PlantParams(),
-        anfc=DSCSpec(k=(2.0, 4.0, 8.0, 3.0), lam=_PAPER_LAM),
-        anc=DSCSpec(k=(2.0, 4.0, 8.0, 3.0), lam=_PAPER_LAM),
-        pid=PIDParams(100.0, 2.0, 10.0),
-        esn=ESNSpec(),
-        model=ModelParams(),
-    )
-
-
-def _default() -> Preset:
-    # F1 is the paper's tracking funnel; the inner funnels F2..F4 are constant (φ0 = 0). SPEC §7
-    # widened them like F1 (φ0 = 4.3·φ∞), which divides the derived-form gain k/F by ~5 just when
-    # the plant breaks away from stiction and crosses the backlash gap: the load is then kicked
-    # (max|e1| ≈ 0.095 rad at t ≈ 0.1 s, torque saturated). Constant inner funnels remove that
-    # (≈ 0.024 rad, no saturation) and leave the steady state unchanged (docs/derivation.md §8).
-    phi0 = (0.12, 0.0, 0.0, 0.0)
-    return Preset(
-        name="default",
-        description="A working set (SPEC §7, constant inner funnels): derived gain form, fast CTDs",
-        sim=SimConfig(gain_form="derived"),
-        plant=PlantParams(),
-        anfc=DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM,
-                     phi0=phi0, phiinf=_PHI_INF),
-        anc=DSCSpec(k=_OMEGA, lam=_WORK_LAM, phi0=phi0, phiinf=_PHI_INF),
-        pid=PIDParams(100.0, 2.0, 10.0),
-        esn=ESNSpec(),
-        model=ModelParams(),
-    )
-
-
-BUILTIN = {"default": _default, "paper": _paper}
+from .builtins import BUILTIN  # noqa: E402  (the built-in presets use the classes above)
 
 
 def names() -> list[str]:

@@ -100,7 +100,6 @@ class FunnelParams(NamedTuple):
 
 
 GAIN_FORMS = ("paper", "derived")
-CONTROLLERS = ("anfc", "anc", "pid")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,14 +6,15 @@ Bad input raises ValueError, printed as one line with exit status 2 (``cliutil.g
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 import tomllib
 
 import numpy as np
 
-from . import cliutil, io, presets
+from .. import io
+from ..config import presets
+from . import common as cliutil
 
 CASE_TITLES = {"case1": "Case 1: $x_d = 7\\sin(2\\pi t/4)$", "case2": "Case 2: $x_d = 9\\sin(2\\pi t/6)$"}
 RUN_KEYS = ("controller", "case", "x0", "reference")
@@ -90,7 +91,7 @@ def metrics_markdown(table: dict, preset: presets.Preset) -> str:
 
 
 def _run_one(preset: presets.Preset, controller: str, ref, x0=None):
-    from .rollout import check_initial_errors, rollout
+    from ..sim.rollout import check_initial_errors, rollout
 
     params = preset.params(controller)
     if controller == "anfc":
@@ -101,7 +102,8 @@ def _run_one(preset: presets.Preset, controller: str, ref, x0=None):
 def cmd_reproduce(args) -> int:
     from tqdm import tqdm
 
-    from . import metrics, plots, references
+    from ..experiments import trajectory_figure as plots
+    from ..sim import metrics, references
 
     cliutil.enable_x64(args.dtype)
     preset = _with_horizon(presets.load(args.preset), args.horizon)
@@ -133,7 +135,7 @@ def _num(where, v):
 
 def reference_from_dict(d: dict, ramp: float):
     """A reference from a [run.reference] table: kind = sine | multisine | chirp | p2p."""
-    from . import references
+    from ..sim import references
 
     if not isinstance(d, dict):
         raise ValueError(f"run.reference must be a table, got {d!r}")
@@ -159,7 +161,7 @@ def reference_from_dict(d: dict, ramp: float):
 
 def _load_config(args):
     """(preset, controller, ref, x0) from --config FILE.toml (a preset plus an optional [run])."""
-    from . import references
+    from ..sim import references
 
     if args.config is None:
         preset = _with_horizon(presets.load(args.preset), args.horizon)
@@ -198,7 +200,7 @@ def _load_config(args):
 
 
 def cmd_simulate(args) -> int:
-    from . import metrics
+    from ..sim import metrics
 
     cliutil.enable_x64(args.dtype)
     preset, controller, ref, x0 = _load_config(args)
@@ -258,11 +260,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?", default=None)
     p.set_defaults(func=cmd_presets)
 
-    if importlib.util.find_spec("anfc_jax.batch_cli") is not None:  # anfc compare / anfc sweep
-        from . import batch_cli
+    from . import batch  # anfc compare / anfc sweep
 
-        batch_cli.register(sub)
+    batch.register(sub)
+    for ep in _plugins():  # sub-commands of packages built on top (e.g. ``anfc study`` from tuning)
+        ep.load()(sub)
     return ap
+
+
+PLUGIN_GROUP = "anfc.commands"
+
+
+def _plugins():
+    """Entry points of group ``anfc.commands``: callables ``register(subparsers)``. Packages on
+    top of the simulator (``tuning``) add sub-commands this way, so ``anfc_jax`` never imports them."""
+    from importlib.metadata import entry_points
+
+    return sorted(entry_points(group=PLUGIN_GROUP), key=lambda ep: ep.name)
 
 
 def _main(argv) -> int:

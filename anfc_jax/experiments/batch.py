@@ -38,9 +38,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from . import io
-from .params import FunnelParams, SimConfig
-from .rollout import rollout
+from .. import io
+from ..sim.params import FunnelParams, SimConfig
+from ..sim.rollout import rollout
 
 PAUSE_ENV = "ANFC_BATCH_PAUSE"  # seconds to sleep after each chunk (tests of kill/resume)
 DEFAULT_MAX_CHUNK = 512
@@ -274,10 +274,10 @@ def prepare(out: str, kind: str, config: dict, chunk: Optional[int], n_cases: in
 def code_hash() -> str:
     """SHA-256 of the package's Python sources (recorded; a changed hash on --resume warns)."""
     h = hashlib.sha256()
-    root = os.path.dirname(os.path.abspath(__file__))
-    for path in sorted(glob.glob(os.path.join(root, "*.py"))):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for path in sorted(glob.glob(os.path.join(root, "**", "*.py"), recursive=True)):
         with open(path, "rb") as fh:
-            h.update(os.path.basename(path).encode() + b"\0" + fh.read())
+            h.update(os.path.relpath(path, root).encode() + b"\0" + fh.read())
     return h.hexdigest()
 
 

@@ -29,9 +29,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import references
-from .cliutil import check_names
-from .references import RefParams
+from ..sim import references
+from ..cli.common import check_names
+from ..sim.references import RefParams
 
 FAMILIES = ("sine", "multisine", "p2p", "chirp", "bandlimited")
 V_MAX = 12.0  # rad/s, peak reference speed

@@ -15,8 +15,13 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from . import __version__, batch, families, plant_draws, presets
-from .params import CONTROLLERS, validate_sim
+from .. import __version__
+from ..config import presets
+from . import batch, families, plant_draws
+from ..sim import controllers
+from ..sim.params import validate_sim
+
+CONTROLLERS = controllers.names()
 
 META_COLUMNS = ("case", "family", "plant_kind", "J_m", "J_l", "b_m", "b_l", "k", "alpha", "deadzone",
                 "dl_step", "dl_t_step")
@@ -226,7 +231,8 @@ def worst_cases(rows: Sequence[dict], controller: str, k: int = 3) -> list[int]:
 
 
 def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3, figures: bool = True) -> dict:
-    from . import compare_plots, io
+    from .. import io
+    from . import figures as compare_plots
 
     summary = summarize(rows, CONTROLLERS)
     by_family = breakdown(rows, CONTROLLERS, "family")

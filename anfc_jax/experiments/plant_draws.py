@@ -17,8 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .cliutil import check_names
-from .params import PlantParams, validate_plant
+from ..cli.common import check_names
+from ..sim.params import PlantParams, validate_plant
 
 PLANT_KINDS = ("nominal", "perturbed", "deadzone", "disturbance")
 PERTURBED_FIELDS = ("J_m", "J_l", "b_m", "b_l", "k", "alpha", "Fc_m", "Fc_l")

@@ -20,7 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import funnel, metrics, plant as plant_mod, references
-from .controllers import Controller, DSCState, Measurement, dsc_initial_errors, get_controller
+from . import controllers
+from .controllers import Measurement
+from .controllers.dsc import dsc_initial_errors
 from .params import FunnelParams, PlantParams, SimConfig
 
 
@@ -52,29 +54,12 @@ def _finite_tree(tree):
     return functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(l)) for l in leaves])
 
 
-# The scan carries the state component-wise ("structure of arrays"): the plant state as four
-# scalars, the CTDs as (ϑ, υ), the funnel widening as four scalars. Under vmap each is then
-# one contiguous batch array, and the stack/unstack around the public step functions cancel
-# in XLA (slice of concatenate), so the CPU backend vectorises every operation over the batch.
-
-def _split_state(cs):
-    if isinstance(cs, DSCState):
-        return cs._replace(ctd=(cs.ctd[..., 0], cs.ctd[..., 1]), W=(cs.W[0], cs.W[1]),
-                           beta=plant_mod.unstack(cs.beta))
-    return cs
-
-
-def _join_state(cs):
-    if isinstance(cs, DSCState):
-        return cs._replace(ctd=jnp.stack(cs.ctd, axis=-1), W=jnp.stack(cs.W), beta=jnp.stack(cs.beta, axis=-1))
-    return cs
-
-
 class LoopCarry(NamedTuple):
-    """State of the closed loop between samples (component-wise, see above)."""
+    """State of the closed loop between samples, component-wise ("structure of arrays"): under
+    vmap each leaf is one contiguous batch array, which the CPU backend vectorises."""
 
     xs: tuple  # plant state (x1, x2, x3, x4) at t_k
-    cs: Any  # controller state, split by _split_state
+    cs: Any  # controller state, split by its registry entry
     div: Any  # bool, diverged at or before t_k
     ref: tuple  # (x_d, ẋ_d) at t_k
     dist: Any  # plant disturbances over [t_k, t_k+1]
@@ -103,14 +88,14 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0)
     divergence check and freeze. ``params`` of the step may differ from those of the initial
     state (e.g. wrapped for a gradient guard).
     """
-    ctrl = get_controller(controller) if isinstance(controller, str) else controller
+    ctrl = controllers.get(controller)
     dtype = jnp.result_type(x0)
     h = cfg.h
     t0 = jnp.zeros((), dtype)
     ref_c = references.split(ref)
     xd0, xdd0 = references.split_value_and_derivative(ref_c, t0)
     cstate0 = ctrl.init(params, Measurement(t0, x0, xd0, xdd0, plant.u_max), cfg)
-    carry0 = LoopCarry(plant_mod.unstack(x0), _split_state(cstate0), jnp.zeros((), bool), (xd0, xdd0),
+    carry0 = LoopCarry(plant_mod.unstack(x0), ctrl.split(cstate0), jnp.zeros((), bool), (xd0, xdd0),
                        plant_mod.disturbances(t0, h, cfg.substeps, plant))
 
     def step(p, carry: LoopCarry, k):
@@ -118,13 +103,13 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0)
         # by the previous sample: a carried value is materialised once, where a value computed
         # here is copied by XLA into every fusion that reads it (the sines once per run)
         xs, css, div, (xd, xd_dot), dist = carry
-        x, cs = jnp.stack(xs, axis=-1), _join_state(css)
+        x, cs = jnp.stack(xs, axis=-1), ctrl.join(css)
         t = k.astype(dtype) * h
         meas = Measurement(t, x, xd, xd_dot, plant.u_max)
         cs_new, u_cmd, info = ctrl.step(p, cs, meas, cfg)
         u = plant_mod.saturate(u_cmd, plant)
         xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist))
-        css_new = _split_state(cs_new)
+        css_new = ctrl.split(cs_new)
         ok = functools.reduce(jnp.logical_and, [jnp.abs(v) < cfg.div_bound for v in xs_new],
                               _finite_tree((xs_new, css_new, u_cmd)) & (jnp.abs(xs[0] - xd) < cfg.div_error))
         div_new = div | ~ok
@@ -141,7 +126,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0)
     return carry0, step
 
 
-def _scan_rollout(controller: Controller, cfg: SimConfig, params, plant: PlantParams, ref,
+def _scan_rollout(controller, cfg: SimConfig, params, plant: PlantParams, ref,
                   spec: FunnelParams, x0):
     carry0, step = closed_loop(controller, cfg, params, plant, ref, x0)
 
@@ -164,8 +149,7 @@ def _scan_rollout(controller: Controller, cfg: SimConfig, params, plant: PlantPa
 @functools.lru_cache(maxsize=64)
 def make_rollout(controller: str, cfg: SimConfig):
     """Jitted ``f(params, plant, ref, spec, x0) -> Result`` for a controller name and config."""
-    ctrl = get_controller(controller)
-    return jax.jit(functools.partial(_scan_rollout, ctrl, cfg))
+    return jax.jit(functools.partial(_scan_rollout, controllers.get(controller), cfg))
 
 
 def trim_reference(ref):
@@ -198,7 +182,7 @@ def rollout(controller: str, params, plant: PlantParams, ref, spec: FunnelParams
     ref = trim_reference(ref)
     if jit:
         return make_rollout(controller, cfg)(params, plant, ref, spec, x0)
-    return _scan_rollout(get_controller(controller), cfg, params, plant, ref, spec, x0)
+    return _scan_rollout(controllers.get(controller), cfg, params, plant, ref, spec, x0)
 
 
 def batch_rollout(controller: str, cfg: SimConfig, params, plant, ref, spec, x0=None,
@@ -217,7 +201,7 @@ def batch_rollout(controller: str, cfg: SimConfig, params, plant, ref, spec, x0=
 @functools.lru_cache(maxsize=64)
 def _make_batch(controller: str, cfg: SimConfig, axes: tuple):
     """Jitted vmap, cached: a new jax.jit per call would recompile on every call."""
-    return jax.jit(jax.vmap(functools.partial(_scan_rollout, get_controller(controller), cfg), in_axes=(*axes, None)))
+    return jax.jit(jax.vmap(functools.partial(_scan_rollout, controllers.get(controller), cfg), in_axes=(*axes, None)))
 
 
 def check_initial_errors(params, ref, cfg: SimConfig, x0=None, where: str = "anfc") -> np.ndarray:

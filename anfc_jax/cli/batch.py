@@ -11,8 +11,8 @@ import os
 import sys
 import time
 
-from . import families, plant_draws
-from .cliutil import Parser
+from ..experiments import families, plant_draws
+from .common import Parser
 
 PROG = "anfc"
 
@@ -85,8 +85,8 @@ def _device_line() -> str:
 
 
 def cmd_compare(args) -> int:
-    from . import batch, compare
-    from .cliutil import enable_x64
+    from ..experiments import batch, compare
+    from .common import enable_x64
 
     if args.worst < 0:
         raise ValueError(f"--worst must be >= 0, got {args.worst}")
@@ -108,7 +108,7 @@ def cmd_compare(args) -> int:
 def _run_and_write(args, study, chunk: int, write) -> int:
     """Run the missing chunks of a study, then (process 0 only) write the outputs, the timing
     and print the summary table that ``write(rows)`` returns."""
-    from . import batch
+    from ..experiments import batch
 
     t0 = time.time()
     rows = batch.run_study(study, args.out, chunk, progress=not args.no_progress, log=_log)
@@ -124,7 +124,7 @@ def _run_and_write(args, study, chunk: int, write) -> int:
 
 def _write_timing(out: str, t_runs: float, t_total: float, chunk: int) -> None:
     import jax
-    from . import io
+    from .. import io
     io.write_json(os.path.join(out, "timing.json"), {
         "wall_s_runs": round(t_runs, 3), "wall_s_total": round(t_total, 3), "chunk": chunk,
         "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
@@ -132,8 +132,8 @@ def _write_timing(out: str, t_runs: float, t_total: float, chunk: int) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from . import batch, sweep
-    from .cliutil import enable_x64
+    from ..experiments import batch, sweep
+    from .common import enable_x64
 
     if args.chunk is not None and args.chunk <= 0:
         raise ValueError(f"--chunk must be an integer > 0, got {args.chunk}")
@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .cliutil import guarded
+    from .common import guarded
 
     def run(a):
         args = build_parser().parse_args(a)

@@ -5,7 +5,7 @@ from typing import Sequence
 
 import numpy as np
 
-from . import io
+from .. import io
 
 COLORS = {"anfc": "tab:blue", "anc": "tab:orange", "pid": "tab:green"}
 

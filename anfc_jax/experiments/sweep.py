@@ -41,9 +41,14 @@ from typing import Optional
 
 import numpy as np
 
-from . import __version__, batch, compare, families, io, plant_draws, presets
-from .params import CONTROLLERS, ModelParams, PIDParams, PlantParams
-from .presets import DSCSpec
+from .. import __version__, io
+from ..config import presets
+from . import batch, compare, families, plant_draws
+from ..sim import controllers
+from ..sim.params import ModelParams, PIDParams, PlantParams
+
+CONTROLLERS = controllers.names()
+from ..config.presets import DSCSpec
 
 TOP_KEYS = ("mode", "samples", "seed", "controllers", "n_refs", "families", "plants", "plant_variation",
             "horizon", "transient", "preset", "preset_anfc", "preset_anc", "preset_pid", "metric", "params")
@@ -411,7 +416,8 @@ def markdown_table(r: Resolved, summary: list, max_rows: int = 60) -> str:
 
 
 def write_outputs(r: Resolved, rows, out: str, figures: bool = True) -> list:
-    from . import compare_plots, io
+    from .. import io
+    from . import figures as compare_plots
 
     sw = r.sw
     summary = summarize(r, rows)

@@ -1,40 +1,16 @@
-"""ANFC, ANC and PID as pairs of pure functions ``init`` / ``step`` (SPEC §4).
-
-Every gain is in the explicit ``params`` pytree argument; the static ``SimConfig`` holds
-only structure (sample time, gain form, recovery on/off). A controller step sees the
-measurement at sample t_k, returns the torque command for [t_k, t_k+1) and its new state
-(CTDs, reservoir and adaptive weights already advanced to t_k+1).
-"""
+"""ANFC (dynamic surface control with funnels, CTDs and an ESN compensator) and ANC, the same
+design without the funnel (SPEC §4, docs/derivation.md §4)."""
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from . import ctd, esn, funnel
-from .params import DSCParams, PIDParams, SimConfig
+from .. import ctd, esn, funnel
+from ..params import DSCParams, SimConfig
+from ..plant import unstack
+from .base import Controller, Info, Measurement
 
-
-class Measurement(NamedTuple):
-    t: Any  # s
-    x: Any  # (4,) [θl, θ̇l, θm, θ̇m]
-    xd: Any  # rad, reference
-    xd_dot: Any  # rad/s, exact reference derivative
-    u_max: Any  # N·m, actuator limit (for anti-windup)
-
-
-class Info(NamedTuple):
-    e: Any  # (4,) error surfaces e1..e4 (e1 = x1 − x_d for every controller)
-    wnorm: Any  # (2,) ‖Ŵ1‖, ‖Ŵ2‖
-
-
-class Controller(NamedTuple):
-    name: str
-    init: Callable  # (params, meas, cfg) -> state
-    step: Callable  # (params, state, meas, cfg) -> (state, u_cmd, Info)
-
-
-# ------------------------------------------------------------------------------ DSC (ANFC/ANC)
 
 class DSCState(NamedTuple):
     ctd: Any  # (4, 2) CTD states [ϑ_i, υ_i] for inputs (x_d, α1, α2, α3)
@@ -126,38 +102,16 @@ ANFC = Controller("anfc", _dsc_init(True), _dsc_step(True))
 ANC = Controller("anc", _dsc_init(False), _dsc_step(False))
 
 
-# ------------------------------------------------------------------------------------- PID
-
-class PIDState(NamedTuple):
-    integ: Any  # rad·s, ∫e dt
 
 
-def _pid_law(p: PIDParams, s: PIDState, meas: Measurement):
-    e = meas.xd - meas.x[0]
-    edot = meas.xd_dot - meas.x[1]
-    return e, edot, p.kp * e + p.ki * s.integ + p.kd * edot
+# The scan carries the state component-wise ("structure of arrays"): the CTDs as (ϑ, υ), the
+# weights as (Ŵ1, Ŵ2), the funnel widening as four scalars. Under vmap each is then one
+# contiguous batch array, and the stack/unstack around the step cancel in XLA (slice of
+# concatenate), so the CPU backend vectorises every operation over the batch.
+
+def split_state(cs: DSCState) -> DSCState:
+    return cs._replace(ctd=(cs.ctd[..., 0], cs.ctd[..., 1]), W=(cs.W[0], cs.W[1]), beta=unstack(cs.beta))
 
 
-def _pid_init(p: PIDParams, meas: Measurement, cfg: SimConfig) -> PIDState:
-    return PIDState(jnp.zeros((), jnp.result_type(meas.x)))
-
-
-def _pid_step(p: PIDParams, s: PIDState, meas: Measurement, cfg: SimConfig):
-    e, edot, u = _pid_law(p, s, meas)
-    # clamping anti-windup: freeze the integrator while saturated and pushing further out
-    windup = (jnp.abs(u) > meas.u_max) & (e * u > 0)
-    integ = jnp.where(windup, s.integ, s.integ + cfg.h * e)
-    zero = jnp.zeros_like(e)
-    return PIDState(integ), u, Info(jnp.stack([-e, -edot, zero, zero]), jnp.stack([zero, zero]))
-
-
-PID = Controller("pid", _pid_init, _pid_step)
-
-CONTROLLER_BY_NAME = {"anfc": ANFC, "anc": ANC, "pid": PID}
-
-
-def get_controller(name: str) -> Controller:
-    try:
-        return CONTROLLER_BY_NAME[name]
-    except KeyError:
-        raise ValueError(f"controller must be one of {sorted(CONTROLLER_BY_NAME)}, got {name!r}") from None
+def join_state(cs: DSCState) -> DSCState:
+    return cs._replace(ctd=jnp.stack(cs.ctd, axis=-1), W=jnp.stack(cs.W), beta=jnp.stack(cs.beta, axis=-1))

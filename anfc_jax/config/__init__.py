@@ -1,0 +1,1 @@
+"""Configuration: presets (built-in and TOML), the one schema that validates every field."""
