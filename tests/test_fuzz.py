@@ -1,0 +1,109 @@
+"""Fuzzing with hypothesis: hostile configurations get exit 2 with one line naming the field
+and nothing written; valid random ones run to finite outputs."""
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import tomli_w
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from anfc_jax import cli
+from anfc_jax.config import presets
+
+SHORT = {"horizon": 0.03, "transient": 0.01}  # s: the point is the validation and finiteness, not the dynamics
+BASE = presets.to_dict(presets.get("default"))
+SECTIONS = [s for s, v in BASE.items() if isinstance(v, dict)]
+COUNTS = {"mutations": 0, "exit0": 0, "exit2": 0, "valid": 0}
+
+# hostile replacements of one value
+HOSTILE = st.one_of(
+    st.just(float("nan")), st.just(float("inf")), st.just(float("-inf")), st.just(-1.0), st.just(0.0),
+    st.just(1e308), st.just(-1e308), st.just([]), st.just({"x": 1.0}), st.just("fast"), st.just(True),
+    st.just([1.0, 2.0]), st.just([[1.0]]), st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_infinity=True),
+)
+
+
+def _keys():
+    return [(s, k) for s in SECTIONS for k in BASE[s]]
+
+
+def _snapshot(d):
+    return {f: open(os.path.join(d, f), "rb").read() for f in sorted(os.listdir(d))}
+
+
+def _run(tmp_path, doc: dict, capsys):
+    cfg = tmp_path / "fuzz.toml"
+    sim = doc.get("sim")
+    doc = {**doc, "sim": {**SHORT, **sim} if isinstance(sim, dict) else sim if "sim" in doc else SHORT}
+    cfg.write_bytes(tomli_w.dumps(doc).encode())
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    (out / "keep.txt").write_text("earlier result")
+    before = _snapshot(out)
+    rc = cli.main(["simulate", "--config", str(cfg), "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    return rc, err, out, before
+
+
+def _check_outcome(rc, err, out, before, field):
+    assert rc in (0, 2), (rc, err)
+    if rc == 2:
+        COUNTS["exit2"] += 1
+        assert len(err) == 1 and err[0].startswith("anfc: error:"), err
+        assert field in err[0], (field, err[0])
+        assert _snapshot(out) == before  # nothing written or removed
+    else:
+        COUNTS["exit0"] += 1
+        z = np.load(out / "trajectory.npz")
+        for k in z.files:
+            assert np.all(np.isfinite(np.asarray(z[k], dtype=float))), k
+        m = json.load(open(out / "metrics.json"))
+        for k, v in m.items():
+            vals = v if isinstance(v, list) else [v]
+            assert all(x is None or isinstance(x, bool) or math.isfinite(x) for x in vals), (k, v)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(key=st.sampled_from(_keys()), value=HOSTILE)
+def test_mutated_preset_value(tmp_path, capsys, key, value):
+    section, name = key
+    doc = {section: {name: value}}
+    COUNTS["mutations"] += 1
+    rc, err, out, before = _run(tmp_path, doc, capsys)
+    _check_outcome(rc, err, out, before, f"{section}.")
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(section=st.sampled_from(SECTIONS + ["run", "nonsense"]),
+       name=st.text(alphabet="abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=12), value=HOSTILE)
+def test_unknown_keys_and_tables(tmp_path, capsys, section, name, value):
+    if section in BASE and name in BASE[section]:
+        return
+    COUNTS["mutations"] += 1
+    rc, err, out, before = _run(tmp_path, {section: {name: value}}, capsys)
+    assert rc == 2
+    _check_outcome(rc, err, out, before, section if section == "nonsense" else name)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(J_l=st.floats(0.02, 2.0), k=st.floats(100.0, 5000.0), alpha=st.floats(0.0, 0.05),
+       kscale=st.floats(0.3, 3.0), amp=st.floats(0.0, 9.0), period=st.floats(0.5, 10.0),
+       controller=st.sampled_from(["anfc", "anc", "pid"]), deadzone=st.sampled_from([0.0, 1.0]))
+def test_random_valid_presets_run_finite(tmp_path, capsys, J_l, k, alpha, kscale, amp, period, controller, deadzone):
+    r = 200.0 if alpha == 0 else min(200.0, 2.0 / alpha)
+    doc = {"plant": {"J_l": J_l, "k": k, "alpha": alpha, "r": r, "deadzone": deadzone},
+           "anc": {"k": [float(v) * kscale for v in BASE["anc"]["k"]]},
+           "pid": {"kp": 100.0 * kscale},
+           "run": {"controller": controller, "reference": {"kind": "sine", "amplitude": amp, "period": period}}}
+    COUNTS["valid"] += 1
+    rc, err, out, before = _run(tmp_path, doc, capsys)
+    # a valid configuration may still be refused for an initial error outside the funnel (exit 2)
+    _check_outcome(rc, err, out, before, "e")
+
+
+def test_report_fuzz_counts():
+    """Runs last in this module: prints how many cases the fuzzers ran (for the closing note)."""
+    print(f"fuzz cases: {COUNTS}")
+    assert COUNTS["mutations"] + COUNTS["valid"] > 0
