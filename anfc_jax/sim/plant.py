@@ -5,10 +5,44 @@ State x = [θl, θ̇l, θm, θ̇m]. The motor torque u is held constant over a c
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .params import PlantParams
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantStructure:
+    """Which plant terms can be non-zero: static, so XLA never sees dead work.
+
+    ``GENERIC`` (everything on) is always correct. ``structure_of(plant)`` narrows it from the
+    concrete values of a plant or a stacked batch of plants; dropping a term that is exactly
+    zero in every run leaves the results bitwise unchanged (x + 0·y = x, 1·y = y).
+    """
+
+    stribeck: bool = True  # some Fs != Fc: the e^(−(ω/ωs)²) hump
+    backlash: str = "blend"  # "smooth" (deadzone = 0 everywhere), "hard" (= 1 everywhere) or "blend"
+    disturbance: bool = True  # some disturbance coefficient != 0
+
+
+GENERIC = PlantStructure()
+_DIST = ("dl_const", "dl_amp", "dl_step", "dm_const", "dm_amp", "dm_step")
+
+
+def structure_of(plant: PlantParams) -> PlantStructure:
+    """The narrowest structure valid for every run of ``plant`` (GENERIC for traced values)."""
+    try:
+        v = {f: np.asarray(getattr(plant, f), dtype=float) for f in PlantParams._fields}
+    except Exception:  # noqa: BLE001 - a tracer: values unknown
+        return GENERIC
+    dz = v["deadzone"]
+    backlash = "smooth" if np.all(dz == 0) else "hard" if np.all(dz == 1) else "blend"
+    stribeck = bool(np.any(v["Fs_m"] != v["Fc_m"]) or np.any(v["Fs_l"] != v["Fc_l"]))
+    disturbance = bool(any(np.any(v[f] != 0) for f in _DIST))
+    return PlantStructure(stribeck, backlash, disturbance)
 
 
 def smooth_backlash(delta, alpha, r):
@@ -21,16 +55,20 @@ def deadzone_backlash(delta, alpha):
     return delta - jnp.clip(delta, -alpha, alpha)
 
 
-def shaft_torque(delta, p: PlantParams):
+def shaft_torque(delta, p: PlantParams, backlash: str = "blend"):
     """T_s = k·f(Δ), blending smooth (deadzone = 0) and hard (deadzone = 1) backlash."""
+    if backlash == "smooth":
+        return p.k * smooth_backlash(delta, p.alpha, p.r)
+    if backlash == "hard":
+        return p.k * deadzone_backlash(delta, p.alpha)
     f = (1.0 - p.deadzone) * smooth_backlash(delta, p.alpha, p.r) \
         + p.deadzone * deadzone_backlash(delta, p.alpha)
     return p.k * f
 
 
-def friction(omega, Fc, Fs, omega_s, omega_c):
+def friction(omega, Fc, Fs, omega_s, omega_c, stribeck: bool = True):
     """Smooth Coulomb friction with optional Stribeck hump: (Fc + (Fs−Fc)e^(−(ω/ωs)²))·tanh(ω/ωc)."""
-    level = Fc + (Fs - Fc) * jnp.exp(-jnp.square(omega / omega_s))
+    level = Fc + (Fs - Fc) * jnp.exp(-jnp.square(omega / omega_s)) if stribeck else Fc
     return level * jnp.tanh(omega / omega_c)
 
 
@@ -38,7 +76,7 @@ def disturbance(t, const, amp, freq, step, t_step):
     return const + amp * jnp.sin(2.0 * jnp.pi * freq * t) + step * (t >= t_step)
 
 
-def dynamics_components(x, u, t, p: PlantParams, dist=None):
+def dynamics_components(x, u, t, p: PlantParams, dist=None, st: PlantStructure = GENERIC):
     """ẋ as a tuple (ẋ1, ẋ2, ẋ3, ẋ4) for a state given as a tuple (x1, x2, x3, x4).
 
     Component-wise so that, under vmap, every operation acts on one contiguous batch
@@ -47,13 +85,15 @@ def dynamics_components(x, u, t, p: PlantParams, dist=None):
     if already evaluated (see ``disturbances``).
     """
     x1, x2, x3, x4 = x
-    Ts = shaft_torque(x3 - x1, p)
-    d_l, d_m = disturbances_at(t, p) if dist is None else dist
-    Tfl = friction(x2, p.Fc_l, p.Fs_l, p.omega_s, p.omega_c)
-    Tfm = friction(x4, p.Fc_m, p.Fs_m, p.omega_s, p.omega_c)
-    dx2 = (-p.b_l * x2 + Ts - Tfl + d_l) / p.J_l
-    dx4 = (u - p.b_m * x4 - Ts - Tfm + d_m) / p.J_m
-    return (x2, dx2, x4, dx4)
+    Ts = shaft_torque(x3 - x1, p, st.backlash)
+    Tfl = friction(x2, p.Fc_l, p.Fs_l, p.omega_s, p.omega_c, st.stribeck)
+    Tfm = friction(x4, p.Fc_m, p.Fs_m, p.omega_s, p.omega_c, st.stribeck)
+    dx2 = -p.b_l * x2 + Ts - Tfl
+    dx4 = u - p.b_m * x4 - Ts - Tfm
+    if st.disturbance:
+        d_l, d_m = disturbances_at(t, p) if dist is None else dist
+        dx2, dx4 = dx2 + d_l, dx4 + d_m
+    return (x2, dx2 / p.J_l, x4, dx4 / p.J_m)
 
 
 def disturbances_at(t, p: PlantParams):
@@ -105,15 +145,16 @@ def rk4(f, x, t, dt, n):
     return x
 
 
-def step(x, u, t, h, substeps, p: PlantParams, dist=None):
+def step(x, u, t, h, substeps, p: PlantParams, dist=None, st: PlantStructure = GENERIC):
     """Advance the plant over one control sample [t, t+h] with u held (ZOH).
 
-    dist: the output of ``disturbances(t, h, substeps, p)``, if computed ahead.
+    dist: the output of ``disturbances(t, h, substeps, p)``, if computed ahead (ignored, and
+    need not be computed, when ``st.disturbance`` is False).
     """
-    if dist is None:
-        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p), unstack(x), t, h / substeps, substeps)
+    if dist is None or not st.disturbance:
+        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p, None, st), unstack(x), t, h / substeps, substeps)
     else:
         stage = iter(dist)  # rk4 calls f in stage order
-        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p, next(stage)), unstack(x), t,
+        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p, next(stage), st), unstack(x), t,
                  h / substeps, substeps)
     return jnp.stack(xs, axis=-1)
