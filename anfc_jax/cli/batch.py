@@ -1,7 +1,8 @@
 """``anfc compare`` and ``anfc sweep``: parse, validate, run the batch, write the outputs.
 
 ``register(subparsers)`` adds both sub-commands to the main ``anfc`` parser; ``main(argv)``
-is a stand-alone entry (``python -m anfc_jax.batch_cli compare ...``) with the same parsers.
+is a stand-alone entry with the same parsers (``python -m anfc_jax.cli compare ...`` goes through
+the main ``anfc`` parser).
 Every bad input raises ValueError before anything is written (one line, exit status 2).
 """
 from __future__ import annotations

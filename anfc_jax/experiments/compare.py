@@ -17,16 +17,16 @@ import numpy as np
 
 from .. import __version__
 from ..config import presets
-from . import batch, families, plant_draws
+from . import batch, families, feasibility, plant_draws, stats
 from ..sim import controllers
 from ..sim.params import validate_sim
 
 CONTROLLERS = controllers.names()
 
-META_COLUMNS = ("case", "family", "plant_kind", "J_m", "J_l", "b_m", "b_l", "k", "alpha", "deadzone",
-                "dl_step", "dl_t_step")
-SUMMARY_KEYS = ("violation_rate", "max_abs_e1_p50", "max_abs_e1_p95", "max_abs_e1_max", "rms_e1_mean",
-                "peak_abs_u_max", "tv_u_mean", "diverged")
+PLANT_COLUMNS = ("J_m", "J_l", "b_m", "b_l", "k", "alpha", "deadzone", "dl_step", "dl_t_step")
+# u_req: peak torque the rigid-body model needs for the reference on the run's truth plant (N·m)
+META_COLUMNS = ("case", "family", "plant_kind", *PLANT_COLUMNS, "u_req", "u_req_over_umax")
+SUMMARY_KEYS = stats.SUMMARY_KEYS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,27 +108,24 @@ def config_dict(r: Resolved) -> dict:
             "bounds": {"V_MAX": families.V_MAX, "A_MAX": families.A_MAX}}
 
 
+
+
 def case_inputs(r: Resolved, idx):
     """(stacked refs, stacked plants, meta rows) of case indices idx."""
     c = r.cfg
     refs, fams = families.generate(idx, c.families, c.seed, r.horizon, r.ramp)
     plants, kinds = plant_draws.generate(idx, c.plants, r.base_plant, c.variation_pct, c.seed,
                                          r.horizon, n_families=len(c.families))
-    meta = [{"case": int(i), "family": f, "plant_kind": k,
-             **{name: float(getattr(p, name)) for name in META_COLUMNS[3:]}}
-            for i, f, k, p in zip(idx, fams, kinds, plants)]
-    return refs, plant_draws.stack(plants), meta
+    stacked = plant_draws.stack(plants)
+    u_req = feasibility.required_torque(refs, stacked, r.horizon)
+    meta = [{"case": int(i), "family": f, "plant_kind": k, **{name: float(getattr(p, name)) for name in PLANT_COLUMNS},
+             "u_req": float(u), "u_req_over_umax": float(u) / float(p.u_max)}
+            for i, f, k, p, u in zip(idx, fams, kinds, plants, u_req)]
+    return refs, stacked, meta
 
 
 def study(r: Resolved) -> batch.Study:
-    memo = {}
-
-    def cached(idx):
-        key = (int(idx[0]), len(idx))
-        if key not in memo:
-            memo.clear()
-            memo[key] = case_inputs(r, idx)
-        return memo[key]
+    cached = batch.chunk_cache(lambda idx: case_inputs(r, idx))
 
     def inputs(ctl, idx):
         refs, plants, _ = cached(idx)
@@ -138,52 +135,27 @@ def study(r: Resolved) -> batch.Study:
                        inputs=inputs, meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS)
 
 
-# ------------------------------------------------------------------------------ statistics
+# ------------------------------------------------------------------------------ tables
 
-def summarize(rows: Sequence[dict], controllers: Sequence[str]) -> dict:
-    """{controller: {violation_rate, max|e1| p50/p95/max, mean RMS, max peak |u|, mean TV(u),
-    diverged count}} over all runs of each controller."""
-    out = {}
-    for ctl in controllers:
-        rs = [r for r in rows if r["controller"] == ctl]
-        if not rs:
-            continue
-        col = lambda k: np.array([float(r[k]) for r in rs])
-        me = col("max_abs_e1")
-        out[ctl] = {
-            "violation_rate": float(np.mean(col("violated"))),
-            "max_abs_e1_p50": float(np.percentile(me, 50)),
-            "max_abs_e1_p95": float(np.percentile(me, 95)),
-            "max_abs_e1_max": float(np.max(me)),
-            "rms_e1_mean": float(np.mean(col("rms_e1"))),
-            "peak_abs_u_max": float(np.max(col("peak_abs_u"))),
-            "tv_u_mean": float(np.mean(col("tv_u"))),
-            "diverged": int(np.sum(col("diverged"))),
-        }
-    return out
+TABLE = (("violation_rate_runs", "violation rate (runs)", ".3f"),
+         ("violation_share_samples", "violation share (samples)", ".4f"),
+         ("max_abs_e1_p50", "max\\|e1\\| p50 (rad)", ".4g"), ("max_abs_e1_p95", "p95 (rad)", ".4g"),
+         ("max_abs_e1_max", "max (rad)", ".4g"), ("max_abs_e1_after_p95", "after transient p95 (rad)", ".4g"),
+         ("rms_e1_mean", "mean RMS e1 (rad)", ".4g"), ("peak_abs_u_max", "max peak \\|u\\| (N·m)", ".4g"),
+         ("tv_u_mean", "mean TV(u) (N·m)", ".4g"), ("rms_du_mean", "mean RMS Δu (N·m)", ".4g"),
+         ("saturated_share_mean", "mean saturated share", ".3f"), ("diverged", "diverged", "d"))
 
 
-def breakdown(rows: Sequence[dict], controllers: Sequence[str], key: str) -> dict:
-    """{controller: {group: violation rate}} for key = 'family' or 'plant_kind'."""
-    groups = sorted({r[key] for r in rows}, key=lambda g: str(g))
-    out = {}
-    for ctl in controllers:
-        out[ctl] = {}
-        for g in groups:
-            v = [r["violated"] for r in rows if r["controller"] == ctl and r[key] == g]
-            if v:
-                out[ctl][g] = float(np.mean(v))
-    return out
+def fmt(v, spec: str) -> str:
+    """A statistic for a table; None (no run to stand on) as –."""
+    return "–" if v is None else format(v, spec)
 
 
 def markdown_table(summary: dict) -> str:
-    head = ("| controller | violation rate | max\\|e1\\| p50 (rad) | p95 (rad) | max (rad) | mean RMS e1 (rad) "
-            "| max peak \\|u\\| (N·m) | mean TV(u) (N·m) | diverged |")
-    lines = [head, "|" + "---|" * 9]
+    """One row per controller; percentiles and means over its non-diverged runs."""
+    lines = ["| controller | " + " | ".join(t[1] for t in TABLE) + " |", "|" + "---|" * (len(TABLE) + 1)]
     for ctl, s in summary.items():
-        lines.append(f"| {ctl.upper()} | {s['violation_rate']:.3f} | {s['max_abs_e1_p50']:.4g} | "
-                     f"{s['max_abs_e1_p95']:.4g} | {s['max_abs_e1_max']:.4g} | {s['rms_e1_mean']:.4g} | "
-                     f"{s['peak_abs_u_max']:.4g} | {s['tv_u_mean']:.4g} | {s['diverged']} |")
+        lines.append(f"| {ctl.upper()} | " + " | ".join(fmt(s[k], f) for k, _, f in TABLE) + " |")
     return "\n".join(lines)
 
 
@@ -191,31 +163,42 @@ def _rate_table(title: str, table: dict) -> str:
     groups = sorted({g for d in table.values() for g in d})
     lines = [f"| {title} | " + " | ".join(c.upper() for c in table) + " |", "|" + "---|" * (len(table) + 1)]
     for g in groups:
-        lines.append(f"| {g} | " + " | ".join(f"{table[c].get(g, float('nan')):.3f}" for c in table) + " |")
+        lines.append(f"| {g} | " + " | ".join(fmt(table[c].get(g), ".3f") for c in table) + " |")
     return "\n".join(lines)
 
 
-def summary_markdown(r: Resolved, summary: dict, by_family: dict, by_plant: dict, n_runs: int) -> str:
+def feasibility_line(rows: Sequence[dict]) -> str:
+    """How many cases ask more torque of the rigid-body model than the limit allows."""
+    ratio = np.array([float(r["u_req_over_umax"]) for r in rows if r["controller"] == rows[0]["controller"]])
+    return (f"Feasibility: u_req/u_max (peak torque the rigid-body model needs over the torque limit) "
+            f"median {np.median(ratio):.3g}, max {np.max(ratio):.3g}; {int(np.sum(ratio > 1))} of {ratio.size} "
+            f"cases above 1 (not trackable exactly within the limit by any controller).")
+
+
+def summary_markdown(r: Resolved, summary: dict, by_family: dict, by_plant: dict, rows: Sequence[dict]) -> str:
     c = r.cfg
     F1 = r.spec
     txt = [
         "# anfc compare",
         "",
-        f"N = {c.n} cases (reference × plant draw) × {len(summary)} controllers = {n_runs} runs; "
+        f"N = {c.n} cases (reference × plant draw) × {len(summary)} controllers = {len(rows)} runs; "
         f"horizon {r.horizon:g} s, h = {r.sims['anfc'].h:g} s, {c.dtype}, seed {c.seed}, ramp-in {r.ramp:g} s.",
         f"Presets: ANFC `{c.presets[0]}`, ANC `{c.presets[1]}`, PID `{c.presets[2]}`. "
         f"Families: {', '.join(c.families)}. Plant draws: {', '.join(c.plants)} "
         f"(±{c.variation_pct:g} % for perturbed).",
         f"Violation: any sample with |e1| ≥ F1(t) = {float(F1.phi0[0]):g}·e^(−{float(F1.a[0]):g}t) + "
-        f"{float(F1.phiinf[0]):g} rad (the ANFC preset's first funnel, for all controllers), or divergence.",
+        f"{float(F1.phiinf[0]):g} rad (the ANFC preset's first funnel, for all controllers), or divergence. "
+        f"Percentiles and means are over the non-diverged runs (– where there is none); the after-transient "
+        f"figures start at t = {r.sims['anfc'].transient:g} s.",
+        feasibility_line(rows),
         "",
         markdown_table(summary),
         "",
-        "Violation rate per reference family:",
+        "Violation rate (share of runs) per reference family:",
         "",
         _rate_table("family", by_family),
         "",
-        "Violation rate per plant draw:",
+        "Violation rate (share of runs) per plant draw:",
         "",
         _rate_table("plant", by_plant),
         "",
@@ -226,37 +209,43 @@ def summary_markdown(r: Resolved, summary: dict, by_family: dict, by_plant: dict
 def worst_cases(rows: Sequence[dict], controller: str, k: int = 3) -> list[int]:
     """Case indices of the k worst runs of a controller (diverged first, then max|e1|)."""
     rs = [r for r in rows if r["controller"] == controller]
-    rs.sort(key=lambda r: (-int(r["diverged"]), -float(r["max_abs_e1"]), int(r["case"])))
-    return [int(r["case"]) for r in rs[:k]]
+    key = lambda r: (-int(r["diverged"]), -(float(r["max_abs_e1"]) if r["max_abs_e1"] is not None else np.inf),
+                     int(r["case"]))
+    return [int(r["case"]) for r in sorted(rs, key=key)[:k]]
+
+
+def _worst_traces(r: Resolved, rows: Sequence[dict], worst_k: int) -> dict:
+    """{controller: [(meta, row, t, e1, F1)]} of each controller's worst runs, re-simulated."""
+    traces = {}
+    for ctl in CONTROLLERS:
+        cases = worst_cases(rows, ctl, worst_k)
+        if not cases:
+            continue
+        refs, plants, meta = case_inputs(r, np.array(cases))
+        rec = batch.record_runs(ctl, r.sims[ctl], batch.tile(r.loaded[ctl].params(ctl), len(cases)),
+                                plants, refs, r.spec)
+        info = {row["case"]: row for row in rows if row["controller"] == ctl}
+        traces[ctl] = [(meta[j], info[cases[j]], rec.t[j], rec.e[j, :, 0], rec.F[j, :, 0])
+                       for j in range(len(cases))]
+    return traces
 
 
 def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3, figures: bool = True) -> dict:
+    """summary.{json,csv,md}, breakdown.json and (unless ``figures`` is False) the figures."""
     from .. import io
     from . import figures as compare_plots
 
-    summary = summarize(rows, CONTROLLERS)
-    by_family = breakdown(rows, CONTROLLERS, "family")
-    by_plant = breakdown(rows, CONTROLLERS, "plant_kind")
+    summary = stats.summarize_rows(rows, CONTROLLERS)
+    by_family = stats.violation_rate_by(rows, CONTROLLERS, "family")
+    by_plant = stats.violation_rate_by(rows, CONTROLLERS, "plant_kind")
     io.write_json(os.path.join(out, "summary.json"), summary)
     io.write_json(os.path.join(out, "breakdown.json"), {"family": by_family, "plant_kind": by_plant})
     io.write_text(os.path.join(out, "summary.csv"), batch.rows_to_csv(
         [{"controller": c, **s} for c, s in summary.items()], ("controller", *SUMMARY_KEYS)))
-    io.write_text(os.path.join(out, "summary.md"), summary_markdown(r, summary, by_family, by_plant, len(rows)))
+    io.write_text(os.path.join(out, "summary.md"), summary_markdown(r, summary, by_family, by_plant, rows))
     if figures:
-        phiinf1 = float(r.spec.phiinf[0])
-        compare_plots.cdf_figure(rows, CONTROLLERS, phiinf1, float(r.spec.phi0[0]),
+        compare_plots.cdf_figure(rows, CONTROLLERS, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
                                  os.path.join(out, "cdf_max_e1.png"), transient=r.sims["anfc"].transient)
         compare_plots.violation_figure(by_family, by_plant, os.path.join(out, "violation_rate.png"))
-        traces = {}
-        for ctl in CONTROLLERS:
-            cases = worst_cases(rows, ctl, worst_k)
-            if not cases:
-                continue
-            refs, plants, meta = case_inputs(r, np.array(cases))
-            rec = batch.record_runs(ctl, r.sims[ctl], batch.tile(r.loaded[ctl].params(ctl), len(cases)),
-                                    plants, refs, r.spec)
-            info = {(row["case"]): row for row in rows if row["controller"] == ctl}
-            traces[ctl] = [(meta[j], info[cases[j]], rec.t[j], rec.e[j, :, 0], rec.F[j, :, 0])
-                           for j in range(len(cases))]
-        compare_plots.worst_figure(traces, os.path.join(out, "worst_trajectories.png"))
+        compare_plots.worst_figure(_worst_traces(r, rows, worst_k), os.path.join(out, "worst_trajectories.png"))
     return summary

@@ -30,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..sim import references
-from ..cli.common import check_names
 from ..sim.references import RefParams
+from .names import check_names
 
 FAMILIES = ("sine", "multisine", "p2p", "chirp", "bandlimited")
 V_MAX = 12.0  # rad/s, peak reference speed

@@ -18,27 +18,38 @@ def _plt():
     return plt
 
 
+def _ratio(v, scale: float) -> float:
+    return np.nan if v is None else float(v) / scale
+
+
 def cdf_figure(rows: Sequence[dict], controllers: Sequence[str], phiinf1: float, phi01: float, path: str,
-               transient: float | None = None):
+               transient: float | None = None) -> list:
     """Empirical CDF of max|e1|/φ∞1 per controller (log x): over the whole run and, in a
-    second panel, after the transient (the start-up peak and the steady accuracy differ)."""
+    second panel, after the transient (the start-up peak and the steady accuracy differ).
+
+    The fraction is of all runs of a controller, so runs whose figure is undefined (diverged
+    before it) keep the curve below 1. Returns the curves drawn: (column, controller, x, y).
+    """
     plt = _plt()
     panels = [("max_abs_e1", "whole run")]
     if transient is not None:
         panels.append(("max_abs_e1_after", f"after t = {transient:g} s"))
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), dpi=100, squeeze=False,
                              sharey=True)
+    curves = []
     for ax, (key, title) in zip(axes[0], panels):
         for ctl in controllers:
             sel = [r for r in rows if r["controller"] == ctl]
-            v = np.sort([float(r[key]) / phiinf1 for r in sel])
+            v = np.array([_ratio(r[key], phiinf1) for r in sel])
+            v = np.sort(v[np.isfinite(v)])
             if v.size == 0:
                 continue
             ndiv = sum(int(r["diverged"]) for r in sel)
             viol = np.mean([int(r["violated"]) for r in sel])
-            y = np.arange(1, v.size + 1) / v.size
+            y = np.arange(1, v.size + 1) / len(sel)
             ax.step(np.maximum(v, 1e-6), y, where="post", color=COLORS.get(ctl), lw=1.6,
                     label=f"{ctl.upper()}: violated {viol:.1%}, diverged {ndiv}")
+            curves.append((key, ctl, v, y))
         ax.axvline(1.0, color="k", ls="--", lw=0.8)
         ax.axvline((phi01 + phiinf1) / phiinf1, color="k", ls=":", lw=0.8)
         ax.text(1.0, 0.02, " φ∞1", fontsize=8)
@@ -54,10 +65,11 @@ def cdf_figure(rows: Sequence[dict], controllers: Sequence[str], phiinf1: float,
     fig.tight_layout()
     io.save_figure(fig, path)
     plt.close(fig)
+    return curves
 
 
 def violation_figure(by_family: dict, by_plant: dict, path: str):
-    """Grouped bars: funnel-violation rate per reference family and per plant draw."""
+    """Grouped bars: violation_rate_runs per reference family and per plant draw."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.4), dpi=110, gridspec_kw={"width_ratios": [5, 4]})
     for ax, table, title in ((axes[0], by_family, "reference family"), (axes[1], by_plant, "plant draw")):
@@ -66,12 +78,13 @@ def violation_figure(by_family: dict, by_plant: dict, path: str):
         w = 0.8 / max(len(ctls), 1)
         x = np.arange(len(groups))
         for j, ctl in enumerate(ctls):
-            ax.bar(x + (j - (len(ctls) - 1) / 2) * w, [table[ctl].get(g, np.nan) for g in groups], w,
+            vals = [table[ctl].get(g) for g in groups]
+            ax.bar(x + (j - (len(ctls) - 1) / 2) * w, [np.nan if v is None else v for v in vals], w,
                    color=COLORS.get(ctl), label=ctl.upper())
         ax.set_xticks(x, groups, fontsize=8)
         ax.set_ylim(0, 1.05)
         ax.set_xlabel(title)
-        ax.set_ylabel("violation rate")
+        ax.set_ylabel("violation rate (share of runs)")
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
@@ -98,7 +111,7 @@ def worst_figure(traces: dict, path: str):
             ax.set_ylim(-lim, lim)
             tag = " diverged" if int(row["diverged"]) else ""
             ax.set_title(f"{ctl.upper()} case {meta['case']}: {meta['family']}, {meta['plant_kind']}{tag}\n"
-                         f"max|e1| = {float(row['max_abs_e1']):.3g} rad", fontsize=7)
+                         f"max|e1| = {_ratio(row['max_abs_e1'], 1.0):.3g} rad", fontsize=7)
             ax.tick_params(labelsize=7)
             if i == len(ctls) - 1:
                 ax.set_xlabel("t (s)", fontsize=7)

@@ -17,7 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..cli.common import check_names
+from .names import check_names
 from ..sim.params import PlantParams, validate_plant
 
 PLANT_KINDS = ("nominal", "perturbed", "deadzone", "disturbance")

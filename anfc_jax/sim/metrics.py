@@ -1,4 +1,12 @@
-"""Run metrics, accumulated online inside the scan (so batch runs need not store trajectories)."""
+"""Run metrics, accumulated online inside the scan (so batch runs need not store trajectories).
+
+A sample is *live* while the loop has not diverged. Every e- and u-statistic is taken over
+live samples only; a statistic with no live sample to stand on (an after-transient figure of
+a run that diverged before the transient, any figure of a run that diverged at once) is NaN,
+never 0: ``to_python`` turns it into None (null in JSON) and the batch tables into an empty
+cell. Funnel violations are the exception: a diverged run counts every sample from its
+divergence on as a violation, so its violation fraction stays defined.
+"""
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -11,35 +19,45 @@ class Acc(NamedTuple):
     n: jnp.ndarray  # samples seen
     n_live: jnp.ndarray  # samples before divergence
     n_after: jnp.ndarray  # samples before divergence at t >= transient
-    sum_e1sq: jnp.ndarray
-    sum_e1sq_after: jnp.ndarray
-    sum_abs_e1: jnp.ndarray
-    sum_abs_e1_after: jnp.ndarray
-    max_abs_e1: jnp.ndarray
-    max_abs_e1_after: jnp.ndarray
+    sum_e1sq: jnp.ndarray  # rad²
+    sum_e1sq_after: jnp.ndarray  # rad²
+    sum_abs_e1: jnp.ndarray  # rad·s
+    sum_abs_e1_after: jnp.ndarray  # rad·s
+    max_abs_e1: jnp.ndarray  # rad
+    max_abs_e1_after: jnp.ndarray  # rad
     viol: jnp.ndarray  # (4,) samples with |e_i| >= F_i
     max_depth: jnp.ndarray  # (4,) max(|e_i| − F_i, 0)
-    peak_u: jnp.ndarray  # max |u| applied
-    tv_u: jnp.ndarray  # Σ |u_k − u_{k−1}|
-    u_prev: jnp.ndarray
-    t_div: jnp.ndarray  # first time flagged divergent (inf = never)
+    peak_u: jnp.ndarray  # N·m, max |u| applied
+    tv_u: jnp.ndarray  # N·m, Σ |u_k − u_{k−1}|
+    u_prev: jnp.ndarray  # N·m
+    t_div: jnp.ndarray  # s, first time flagged divergent (inf = never)
+    n_du: jnp.ndarray  # live samples with a predecessor (terms of rms_du)
+    sum_du_sq: jnp.ndarray  # (N·m)², Σ (u_k − u_{k−1})² over those samples
+    n_sat: jnp.ndarray  # live samples with |u| >= u_max (NaN when u_max is not given)
 
 
 def acc_init(dtype) -> Acc:
     z = jnp.zeros((), dtype)
     return Acc(z, z, z, z, z, z, z, z, z, jnp.zeros((4,), dtype), jnp.zeros((4,), dtype), z, z, z,
-               jnp.array(jnp.inf, dtype))
+               jnp.array(jnp.inf, dtype), z, z, z)
 
 
-def acc_update(a: Acc, t, after, e, viol, depth, u, diverged, h) -> Acc:
+def acc_update(a: Acc, t, after, e, viol, depth, u, diverged, h, u_max=None) -> Acc:
     """Add sample t. Once ``diverged``, the e- and u-statistics stop (the frozen plant against a
-    moving reference says nothing more) and every later sample counts as a violation."""
+    moving reference says nothing more) and every later sample counts as a violation.
+
+    ``u`` is the applied (clipped) torque, so |u| >= ``u_max`` (N·m) marks a saturated sample;
+    without ``u_max`` the saturated share is NaN.
+    """
     e1 = e[0]
     ae = jnp.abs(e1)
     live = ~diverged
     lf = live.astype(e1.dtype)
     af = after.astype(e1.dtype) * lf
     first = a.n == 0
+    du = u - a.u_prev
+    df = (~first & live).astype(e1.dtype)
+    sat = jnp.nan if u_max is None else lf * (jnp.abs(u) >= u_max).astype(e1.dtype)
     return Acc(
         n=a.n + 1,
         n_live=a.n_live + lf,
@@ -53,35 +71,48 @@ def acc_update(a: Acc, t, after, e, viol, depth, u, diverged, h) -> Acc:
         viol=a.viol + jnp.where(live, viol.astype(e1.dtype), 1.0),
         max_depth=jnp.maximum(a.max_depth, lf * depth),
         peak_u=jnp.maximum(a.peak_u, lf * jnp.abs(u)),
-        tv_u=a.tv_u + jnp.where(first | diverged, 0.0, jnp.abs(u - a.u_prev)),
+        tv_u=a.tv_u + jnp.where(first | diverged, 0.0, jnp.abs(du)),
         u_prev=u,
         t_div=jnp.where(diverged & ~jnp.isfinite(a.t_div), t, a.t_div),
+        n_du=a.n_du + df,
+        sum_du_sq=a.sum_du_sq + df * du * du,
+        n_sat=a.n_sat + sat,
     )
 
 
+def _defined(n, value):
+    """``value`` where at least one sample stands behind it, NaN elsewhere."""
+    return jnp.where(n > 0, value, jnp.nan)
+
+
 def acc_finish(a: Acc, diverged) -> dict:
-    """Metric dict (JAX arrays; batch dims are carried through)."""
-    n_after = jnp.maximum(a.n_after, 1.0)
+    """Metric dict (JAX arrays; batch dims are carried through). Undefined statistics are NaN."""
+    live = lambda v: _defined(a.n_live, v)
+    after = lambda v: _defined(a.n_after, v)
+    # denominators kept >= 1 so that the discarded branch of the where stays finite (no NaN
+    # gradient leaks through it)
     return {
-        "max_abs_e1": a.max_abs_e1,
-        "max_abs_e1_after": a.max_abs_e1_after,
-        "rms_e1": jnp.sqrt(a.sum_e1sq / jnp.maximum(a.n_live, 1.0)),
-        "rms_e1_after": jnp.sqrt(a.sum_e1sq_after / n_after),
-        "iae_e1": a.sum_abs_e1,
-        "iae_e1_after": a.sum_abs_e1_after,
+        "max_abs_e1": live(a.max_abs_e1),
+        "max_abs_e1_after": after(a.max_abs_e1_after),
+        "rms_e1": live(jnp.sqrt(a.sum_e1sq / jnp.maximum(a.n_live, 1.0))),
+        "rms_e1_after": after(jnp.sqrt(a.sum_e1sq_after / jnp.maximum(a.n_after, 1.0))),
+        "iae_e1": live(a.sum_abs_e1),
+        "iae_e1_after": after(a.sum_abs_e1_after),
         "violation_fraction": a.viol[..., 0] / a.n,
         "violation_fraction_per_surface": a.viol / a.n[..., None],
-        "max_violation_depth": a.max_depth[..., 0],
-        "max_violation_depth_per_surface": a.max_depth,
-        "peak_abs_u": a.peak_u,
+        "max_violation_depth": live(a.max_depth[..., 0]),
+        "max_violation_depth_per_surface": _defined(a.n_live[..., None], a.max_depth),
+        "peak_abs_u": live(a.peak_u),
         "tv_u": a.tv_u,
+        "rms_du": _defined(a.n_du, jnp.sqrt(a.sum_du_sq / jnp.maximum(a.n_du, 1.0))),
+        "saturated_share": live(a.n_sat / jnp.maximum(a.n_live, 1.0)),
         "diverged": diverged,
         "t_diverged": a.t_div,
     }
 
 
 def to_python(metrics: dict) -> dict:
-    """Metric dict of one run as JSON-ready Python values (inf -> None)."""
+    """Metric dict of one run as JSON-ready Python values (NaN and inf -> None)."""
     out = {}
     for k, v in metrics.items():
         arr = np.asarray(v)

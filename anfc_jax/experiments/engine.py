@@ -1,0 +1,160 @@
+"""Batch evaluation engine: many closed-loop runs as one jitted, sharded ``vmap``.
+
+Each call evaluates a stacked batch of (params, plant, ref) with the metrics-only rollout of
+one controller, its batch axis sharded over all visible devices with a ``NamedSharding`` on a
+1-D mesh ("batch"). Batches are padded to a fixed size (a multiple of LANES × the device
+count) so that chunks of any length share one compiled program and a run's numbers do not
+depend on the device count.
+
+Several hosts: call ``jax.distributed.initialize()`` before anything else in every process
+(see docs/compare.md); ``jax.devices()`` then lists all hosts' devices, every process builds
+the same inputs, places its own shards with ``jax.make_array_from_callback`` and gets the
+results back with ``multihost_utils.process_allgather``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ..sim.params import FunnelParams, SimConfig
+from ..sim.rollout import rollout
+
+DEFAULT_MAX_CHUNK = 512
+LANES = 8  # per-device batch padded to a multiple of this (SIMD width of float64 on AVX-512)
+BYTES_PER_CASE = 256 * 1024  # generous estimate for a metrics-only vmapped rollout and its inputs
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """What to run. ``inputs(controller, idx)`` gives stacked (params, plant, ref) for case
+    indices ``idx``; ``meta(idx)`` gives one dict of descriptive columns per case."""
+
+    n_cases: int
+    controllers: tuple
+    cfgs: dict  # controller -> SimConfig (record=False is forced)
+    spec: FunnelParams  # violations of every controller are counted against this funnel
+    inputs: Callable
+    meta: Callable
+    meta_columns: tuple
+
+
+def n_devices() -> int:
+    return len(jax.devices())
+
+
+@functools.lru_cache(maxsize=None)
+def _mesh(n_dev: int) -> Mesh:
+    return Mesh(np.array(jax.devices()[:n_dev]), ("batch",))
+
+
+@functools.lru_cache(maxsize=64)
+def sharded_metrics_fn(controller: str, cfg: SimConfig, n_dev: int):
+    """(jitted vmapped metrics function, batch sharding, replicated sharding)."""
+    mesh = _mesh(n_dev)
+    shard = NamedSharding(mesh, PartitionSpec("batch"))
+    repl = NamedSharding(mesh, PartitionSpec())
+
+    def one(params, plant, ref, spec, x0):
+        return rollout(controller, params, plant, ref, spec, cfg, x0, jit=False).metrics
+
+    f = jax.vmap(one, in_axes=(0, 0, 0, None, None))
+    return jax.jit(f, in_shardings=(shard, shard, shard, repl, repl), out_shardings=shard), shard, repl
+
+
+def _place(tree, sharding):
+    """Host arrays -> global arrays laid out by ``sharding`` (works on one host or several)."""
+    dtype = jnp.result_type(float)
+
+    def put(x):
+        x = np.asarray(x, dtype=dtype)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+    return jax.tree_util.tree_map(put, tree)
+
+
+def _to_host(x) -> np.ndarray:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def _pad_rows(tree, size: int):
+    """Pad the leading axis to ``size`` by repeating the last entry."""
+    def pad(x):
+        x = np.asarray(x)
+        if x.shape[0] == size:
+            return x
+        return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)])
+    return jax.tree_util.tree_map(pad, tree)
+
+
+def evaluate(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelParams,
+             pad_to: Optional[int] = None, n_dev: Optional[int] = None) -> dict:
+    """Metrics (host numpy arrays, leading axis B) of B runs, sharded over ``n_dev`` devices.
+
+    params, plant and ref are stacked along axis 0. The batch is padded to ``pad_to`` (and to
+    a multiple of LANES × the device count) so that chunks of any length share one compiled program.
+    """
+    n_dev = n_dev or n_devices()
+    B = int(np.shape(jax.tree_util.tree_leaves(ref)[0])[0])
+    size = max(B, pad_to or 0)
+    # every device gets a multiple of LANES runs: all runs take the same vectorised code path,
+    # so a run's numbers do not depend on the device count (bitwise, checked in the tests)
+    size = -(-size // (n_dev * LANES)) * n_dev * LANES
+    fn, shard, repl = sharded_metrics_fn(controller, cfg.replace(record=False), n_dev)
+    args = _place(_pad_rows((params, plant, ref), size), shard)
+    spec_g = _place(spec, repl)
+    x0 = _place(np.zeros(4), repl)
+    out = fn(*args, spec_g, x0)
+    return {k: _to_host(v)[:B] for k, v in out.items()}
+
+
+def auto_chunk(n_cases: int, n_dev: int, max_chunk: int = DEFAULT_MAX_CHUNK) -> int:
+    """Cases per chunk: the available memory / BYTES_PER_CASE budget (1/8 of what is free),
+    at most ``max_chunk`` and N, a multiple of the device count."""
+    try:
+        avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        avail = 2 ** 31
+    by_mem = max(1, int(avail // 8 // BYTES_PER_CASE))
+    c = min(n_cases, max_chunk, by_mem)
+    return max(n_dev, (c // n_dev) * n_dev) if c >= n_dev else c
+
+
+def tile(tree, n: int):
+    """A pytree of one controller's parameters repeated along a new leading axis of size n."""
+    return jax.tree_util.tree_map(
+        lambda x: np.broadcast_to(np.asarray(x, dtype=float), (n,) + np.shape(x)).copy(), tree)
+
+
+def stack(trees):
+    """Pytrees of the same structure stacked along a new leading axis (float host arrays)."""
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x, float) for x in xs]), *trees)
+
+
+def chunk_cache(make: Callable) -> Callable:
+    """``make(idx)`` remembered for the last chunk only: a chunk's inputs are built once and
+    read by every controller (and by ``Study.meta``) before the next chunk starts."""
+    memo = {}
+
+    def cached(idx):
+        key = (int(idx[0]), len(idx))
+        if key not in memo:
+            memo.clear()
+            memo[key] = make(idx)
+        return memo[key]
+    return cached
+
+
+def record_runs(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelParams):
+    """Full trajectories (``Record``, leading batch axis) of a few runs, for figures."""
+    def one(p, pl, r):
+        return rollout(controller, p, pl, r, spec, cfg.replace(record=True), None, jit=False).record
+    return jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(one))(params, plant, ref))

@@ -1,0 +1,109 @@
+"""Summary statistics of a set of runs: one name per meaning, shared by compare, sweep, tuning
+and studies.
+
+- ``violation_rate_runs``: share of runs with any sample |e1| >= F1, or diverged (over all runs);
+- ``violation_share_samples``: mean over all runs of the share of samples outside F1 (a
+  diverged run counts every sample from its divergence on);
+- ``max_abs_e1_p50`` / ``_p95`` / ``_max``, ``max_abs_e1_after_p95`` (rad), ``rms_e1_mean``
+  (rad), ``peak_abs_u_max`` (N·m), ``tv_u_mean`` (N·m), ``rms_du_mean`` (N·m),
+  ``saturated_share_mean``: percentiles, means and maxima over the **non-diverged** runs only
+  (a diverged run's figures describe the frozen loop, not the controller), skipping runs
+  whose figure is undefined (NaN); None where no such run is left;
+- ``diverged``: the number of diverged runs.
+
+Two entry points give the same numbers: ``summarize_metrics`` takes a batched metrics dict
+(``rollout(...).metrics`` under vmap, leading axis = runs), ``summarize_rows`` takes the rows
+of runs.csv (``storage.read_csv``: empty cells are None).
+"""
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+
+SUMMARY_KEYS = ("violation_rate_runs", "violation_share_samples", "max_abs_e1_p50", "max_abs_e1_p95",
+                "max_abs_e1_max", "max_abs_e1_after_p95", "rms_e1_mean", "peak_abs_u_max", "tv_u_mean",
+                "rms_du_mean", "saturated_share_mean", "diverged")
+RETIRED = {"violation_rate": ("violation_rate_runs", "violation_share_samples")}
+
+# the per-run columns a summary reads (metrics-dict keys and runs.csv columns alike)
+INPUTS = ("max_abs_e1", "max_abs_e1_after", "rms_e1", "peak_abs_u", "tv_u", "rms_du", "saturated_share",
+          "violation_fraction", "diverged")
+
+# statistic -> (per-run column, reduction over the non-diverged runs)
+_REDUCED = {
+    "max_abs_e1_p50": ("max_abs_e1", lambda v: np.percentile(v, 50)),
+    "max_abs_e1_p95": ("max_abs_e1", lambda v: np.percentile(v, 95)),
+    "max_abs_e1_max": ("max_abs_e1", np.max),
+    "max_abs_e1_after_p95": ("max_abs_e1_after", lambda v: np.percentile(v, 95)),
+    "rms_e1_mean": ("rms_e1", np.mean),
+    "peak_abs_u_max": ("peak_abs_u", np.max),
+    "tv_u_mean": ("tv_u", np.mean),
+    "rms_du_mean": ("rms_du", np.mean),
+    "saturated_share_mean": ("saturated_share", np.mean),
+}
+
+
+def check_key(key: str, where: str) -> str:
+    """``key`` if it names a summary statistic; a retired name gets the names that replaced it."""
+    if key in RETIRED:
+        raise ValueError(f"{where} {key!r} is ambiguous and no longer accepted; use "
+                         f"{' (share of runs) or '.join(repr(k) for k in RETIRED[key])} (mean share of samples)")
+    if key not in SUMMARY_KEYS:
+        raise ValueError(f"{where} must be one of {list(SUMMARY_KEYS)}, got {key!r}")
+    return key
+
+
+def _column(values) -> np.ndarray:
+    """Floats with None (an empty CSV cell) as NaN."""
+    return np.array([np.nan if v is None else float(v) for v in np.ravel(np.asarray(values, dtype=object))])
+
+
+def summarize_columns(cols: Mapping[str, Sequence]) -> dict:
+    """The statistics of ``SUMMARY_KEYS`` from per-run columns (``INPUTS``; None or NaN = undefined)."""
+    c = {k: _column(cols[k]) if k in cols else None for k in INPUTS}
+    div = c["diverged"] > 0
+    vf = c["violation_fraction"]
+    out = {
+        "violation_rate_runs": float(np.mean((vf > 0) | div)) if div.size else None,
+        "violation_share_samples": float(np.mean(vf)) if div.size else None,
+    }
+    for key, (col, reduce) in _REDUCED.items():
+        v = c[col]
+        if v is None:
+            out[key] = None
+            continue
+        v = v[~div]
+        v = v[np.isfinite(v)]
+        out[key] = float(reduce(v)) if v.size else None
+    out["diverged"] = int(np.sum(div))
+    return {k: out[k] for k in SUMMARY_KEYS}
+
+
+def summarize_metrics(m: Mapping[str, np.ndarray]) -> dict:
+    """Statistics of a batched metrics dict (leading axis = runs)."""
+    return summarize_columns({k: np.asarray(m[k]).reshape(-1) for k in INPUTS if k in m})
+
+
+def summarize_rows(rows: Sequence[dict], controllers: Sequence[str]) -> dict:
+    """{controller: statistics} over the rows of each controller (controllers without rows left out)."""
+    out = {}
+    for ctl in controllers:
+        rs = [r for r in rows if r["controller"] == ctl]
+        if rs:
+            out[ctl] = summarize_columns({k: [r.get(k) for r in rs] for k in INPUTS if k in rs[0]})
+    return out
+
+
+def violation_rate_by(rows: Sequence[dict], controllers: Sequence[str], key: str) -> dict:
+    """{controller: {group: violation_rate_runs}} for a grouping column (e.g. 'family')."""
+    groups = sorted({r[key] for r in rows}, key=str)
+    out = {}
+    for ctl in controllers:
+        out[ctl] = {}
+        for g in groups:
+            rs = [r for r in rows if r["controller"] == ctl and r[key] == g]
+            if rs:
+                out[ctl][g] = summarize_columns({k: [r.get(k) for r in rs] for k in INPUTS if k in rs[0]})[
+                    "violation_rate_runs"]
+    return out
