@@ -7,7 +7,7 @@ import pytest
 
 from anfc_jax.cli import batch as batch_cli
 from anfc_jax.config import presets
-from anfc_jax.experiments import batch, compare, families, plant_draws
+from anfc_jax.experiments import batch, compare, families, plant_draws, stats
 from anfc_jax.sim.params import PlantParams
 from anfc_jax.sim.rollout import rollout
 
@@ -52,23 +52,13 @@ def test_bad_variation(pct):
 
 # ----------------------------------------------------------------------------- statistics
 
-def test_summarize_numbers():
+def test_breakdown_and_worst_cases():
     rows = []
-    for j, (e, viol, div, u, tv) in enumerate([(0.01, 0, 0, 5.0, 1.0), (0.02, 1, 0, 7.0, 2.0),
-                                               (0.04, 0, 0, 9.0, 3.0), (0.9, 1, 1, 30.0, 6.0)]):
-        rows.append({"controller": "pid", "case": j, "max_abs_e1": e, "violated": viol, "diverged": div,
-                     "rms_e1": e / 2, "peak_abs_u": u, "tv_u": tv, "family": "sine" if j < 2 else "p2p"})
-    s = compare.summarize(rows, ("anfc", "pid"))
-    assert list(s) == ["pid"]
-    p = s["pid"]
-    assert p["violation_rate"] == 0.5 and p["diverged"] == 1
-    assert p["max_abs_e1_p50"] == pytest.approx(0.03)
-    assert p["max_abs_e1_p95"] == pytest.approx(0.04 + 0.85 * (0.9 - 0.04))
-    assert p["max_abs_e1_max"] == 0.9 and p["peak_abs_u_max"] == 30.0
-    assert p["rms_e1_mean"] == pytest.approx(np.mean([0.005, 0.01, 0.02, 0.45]))
-    assert p["tv_u_mean"] == 3.0
-    assert compare.breakdown(rows, ("pid",), "family") == {"pid": {"p2p": 0.5, "sine": 0.5}}
-    assert compare.worst_cases(rows, "pid", 2) == [3, 2]
+    for j, (e, vf, div) in enumerate([(0.01, 0.0, 0), (0.02, 0.1, 0), (0.04, 0.0, 0), (None, 0.9, 1)]):
+        rows.append({"controller": "pid", "case": j, "max_abs_e1": e, "violation_fraction": vf, "diverged": div,
+                     "violated": int(vf > 0 or div), "family": "sine" if j < 2 else "p2p"})
+    assert stats.violation_rate_by(rows, ("pid",), "family") == {"pid": {"p2p": 0.5, "sine": 0.5}}
+    assert compare.worst_cases(rows, "pid", 2) == [3, 2]  # diverged first (its max|e1| undefined), then max|e1|
 
 
 # ----------------------------------------------------------------------------- end to end
@@ -85,6 +75,23 @@ def small_run(tmp_path_factory):
     return out
 
 
+def _hand_summary(rs):
+    """compare's summary of one controller's rows, computed here from the definitions."""
+    live = [r for r in rs if r["diverged"] == 0]
+    col = lambda k: np.array([r[k] for r in live], float)
+    return {
+        "violation_rate_runs": np.mean([r["violation_fraction"] > 0 or r["diverged"] == 1 for r in rs]),
+        "violation_share_samples": np.mean([r["violation_fraction"] for r in rs]),
+        "max_abs_e1_p50": np.percentile(col("max_abs_e1"), 50),
+        "max_abs_e1_p95": np.percentile(col("max_abs_e1"), 95),
+        "max_abs_e1_max": col("max_abs_e1").max(),
+        "max_abs_e1_after_p95": np.percentile(col("max_abs_e1_after"), 95),
+        "rms_e1_mean": col("rms_e1").mean(), "peak_abs_u_max": col("peak_abs_u").max(),
+        "tv_u_mean": col("tv_u").mean(), "rms_du_mean": col("rms_du").mean(),
+        "diverged": sum(r["diverged"] for r in rs),
+    }
+
+
 def test_compare_writes_table_rows_and_figures(small_run):
     out = small_run
     rows = batch.read_csv(os.path.join(out, "runs.csv"))
@@ -94,21 +101,43 @@ def test_compare_writes_table_rows_and_figures(small_run):
     with open(os.path.join(out, "summary.json")) as fh:
         summary = json.load(fh)
     assert list(summary) == ["anfc", "anc", "pid"]
-    for s in summary.values():
-        assert list(s) == list(compare.SUMMARY_KEYS)
-    again = compare.summarize(rows, ("anfc", "anc", "pid"))
-    for ctl in summary:
-        assert summary[ctl] == pytest.approx(again[ctl], rel=1e-12)
+    for ctl, s in summary.items():
+        assert list(s) == list(stats.SUMMARY_KEYS)
+        hand = _hand_summary([r for r in rows if r["controller"] == ctl])
+        for k, v in hand.items():
+            assert s[k] == pytest.approx(float(v), rel=1e-12, abs=0), (ctl, k)
+    assert 0 < summary["pid"]["violation_rate_runs"] < 1  # the table distinguishes runs, not a constant
     phiinf1 = presets.load("default").spec.phiinf[0]
     for r in rows:
         assert r["violated"] == int(r["violation_fraction"] > 0 or r["diverged"] == 1)
         assert r["max_abs_e1_over_phiinf1"] == pytest.approx(r["max_abs_e1"] / phiinf1, rel=1e-12)
+        assert r["u_req_over_umax"] == pytest.approx(r["u_req"] / 30.0, rel=1e-12)
+    per_case = {}
+    for r in rows:  # a property of (reference, plant), the same for every controller
+        per_case.setdefault(r["case"], set()).add(r["u_req"])
+    assert all(len(v) == 1 for v in per_case.values())
     md = open(os.path.join(out, "summary.md")).read()
-    assert "| ANFC |" in md and "violation rate" in md and "bandlimited" in md
-    for fig in ("cdf_max_e1.png", "violation_rate.png", "worst_trajectories.png"):
-        assert os.path.getsize(os.path.join(out, fig)) > 10_000
+    assert "| ANFC |" in md and "violation rate (runs)" in md and "bandlimited" in md and "u_req/u_max" in md
     with open(os.path.join(out, "summary.csv")) as fh:
-        assert fh.readline().strip() == "controller," + ",".join(compare.SUMMARY_KEYS)
+        assert fh.readline().strip() == "controller," + ",".join(stats.SUMMARY_KEYS)
+    import matplotlib.image as mpimg
+    for fig in ("cdf_max_e1.png", "violation_rate.png", "worst_trajectories.png"):
+        img = mpimg.imread(os.path.join(out, fig))
+        assert img.shape[0] > 200 and img.shape[1] > 300, fig
+        assert np.ptp(img[..., :3]) > 0.5, fig  # something drawn, not a blank canvas
+
+
+def test_cdf_figure_draws_the_rows(tmp_path):
+    """One curve per (panel, controller) with the sorted ratios; undefined runs keep it below 1."""
+    from anfc_jax.experiments import figures
+    rows = [{"controller": c, "case": j, "max_abs_e1": v, "max_abs_e1_after": a, "diverged": d, "violated": d}
+            for c, vals in (("anfc", [(0.03, 0.01, 0), (0.01, 0.02, 0)]), ("pid", [(0.2, None, 1), (0.1, 0.05, 0)]))
+            for j, (v, a, d) in enumerate(vals)]
+    curves = figures.cdf_figure(rows, ("anfc", "pid"), 0.01, 0.1, str(tmp_path / "c.png"), transient=1.0)
+    got = {(k, c): (list(x), list(y)) for k, c, x, y in curves}
+    assert set(got) == {(k, c) for k in ("max_abs_e1", "max_abs_e1_after") for c in ("anfc", "pid")}
+    assert got[("max_abs_e1", "anfc")][0] == pytest.approx([1.0, 3.0])
+    assert got[("max_abs_e1_after", "pid")] == (pytest.approx([5.0]), pytest.approx([0.5]))
 
 
 def test_rows_match_independent_single_runs(small_run):
@@ -124,7 +153,7 @@ def test_rows_match_independent_single_runs(small_run):
         for ctl in ("anfc", "pid"):
             m = rollout(ctl, p.params(ctl), plants[0], ref, p.spec, cfg).metrics
             row = rows[(ctl, case)]
-            for k in ("max_abs_e1", "rms_e1", "peak_abs_u", "tv_u"):
+            for k in ("max_abs_e1", "rms_e1", "peak_abs_u", "tv_u", "rms_du"):
                 assert row[k] == pytest.approx(float(m[k]), rel=1e-9, abs=1e-15), (ctl, case, k)
 
 

@@ -10,8 +10,6 @@ import time
 import numpy as np
 import pytest
 
-from anfc_jax.experiments import batch
-
 ARGS = ["compare", "--n", "12", "--chunk", "4", "--horizon", "0.4", "--seed", "3",
         "--families", "sine,p2p,chirp", "--plants", "nominal,perturbed", "--no-figures", "--no-progress"]
 
@@ -24,12 +22,25 @@ def env(tmp_path_factory):
     e["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     e["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
     e.pop("XLA_FLAGS", None)
-    e.pop(batch.PAUSE_ENV, None)
     return e
 
 
 def _cli(args, env, **kw):
     return [sys.executable, "-m", "anfc_jax.cli", *args]
+
+
+# `anfc` with a sleep after each chunk is written, so that a kill lands between chunks
+PAUSED_CLI = r"""
+import sys, time
+from anfc_jax.experiments import storage
+write = storage.write_part
+def write_then_pause(*args, **kw):
+    write(*args, **kw)
+    time.sleep(60)
+storage.write_part = write_then_pause
+from anfc_jax import cli
+sys.exit(cli.main(sys.argv[1:]))
+"""
 
 
 def test_sigkill_then_resume_gives_identical_rows(tmp_path, env):
@@ -40,8 +51,7 @@ def test_sigkill_then_resume_gives_identical_rows(tmp_path, env):
     assert reference.count("\n") == 1 + 3 * 12
 
     part = str(tmp_path / "killed")
-    slow = dict(env, **{batch.PAUSE_ENV: "60"})  # sleeps after each chunk: the kill lands between chunks
-    proc = subprocess.Popen(_cli(ARGS + ["--out", part], slow), env=slow,
+    proc = subprocess.Popen([sys.executable, "-c", PAUSED_CLI, *ARGS, "--out", part], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     first = os.path.join(part, "parts", "chunk_000000.csv")
     t0 = time.time()
@@ -72,7 +82,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 from anfc_jax.config import presets
-from anfc_jax.experiments import batch, families, plant_draws
+from anfc_jax.experiments import batch, engine, families, plant_draws
 assert len(jax.devices()) == int(sys.argv[1]), jax.devices()
 p = presets.load("default")
 cfg = p.sim.replace(horizon=0.3, transient=0.1, record=False)
@@ -83,7 +93,7 @@ out = {}
 for ctl in ("anfc",):
     m = batch.evaluate(ctl, cfg, batch.tile(p.params(ctl), 5), plant_draws.stack(plants), refs, p.spec)
     out[ctl] = {k: np.asarray(v, float).tolist() for k, v in m.items()}
-fn, shard, _ = batch._sharded_metrics_fn("anfc", cfg, batch.n_devices())
+fn, shard, _ = engine.sharded_metrics_fn("anfc", cfg, engine.n_devices())
 out["mesh_devices"] = len(shard.device_set)
 print(json.dumps(out))
 """

@@ -54,6 +54,22 @@ def test_apply_reaches_the_right_presets():
     assert whole["anfc"].anfc.phiinf == (0.05,) * 4
 
 
+def test_apply_equals_the_preset_toml_path():
+    """Applying a point by replace gives the preset that the TOML path (presets.from_dict) builds."""
+    d = presets.load("default")
+    base = {c: d for c in ("anfc", "anc", "pid")}
+    sw = _sw({"anfc.lam[2]": [50.0], "plant.alpha": [0.02], "model.J_l": [0.3], "esn.input_scale[1]": [0.2]})
+    out = sweep.apply(base, sw, [50.0, 0.02, 0.3, 0.2])
+    lam = [list(r) for r in d.anfc.lam]
+    lam[2] = [50.0] * 4
+    scale = list(d.esn.input_scale)
+    scale[1] = 0.2
+    want = presets.from_dict({"anfc": {"lam": lam}, "plant": {"alpha": 0.02, "r": d.plant.r * d.plant.alpha / 0.02},
+                              "model": {"J_l": 0.3}, "esn": {"input_scale": scale}}, base=d)
+    assert out["anfc"] == want
+    assert out["pid"] == d.replace(plant=want.plant)  # PID sees only the truth plant
+
+
 @pytest.mark.parametrize("d, needle", [
     ({"params": {"plant.foo": [1.0]}}, "unknown parameter name 'plant.foo'"),
     ({"params": {"ctrl.k": [1.0]}}, "unknown parameter name 'ctrl.k'"),
@@ -74,6 +90,9 @@ def test_apply_reaches_the_right_presets():
     ({"params": {"plant.alpha": [0.01]}, "families": ["sine", "saw"]}, "unknown reference family 'saw'"),
     ({"params": {"plant.alpha": [0.01]}, "n_refs": 0}, "n_refs must be an integer >= 1"),
     ({"params": {}}, "at least one parameter"),
+    ({"params": {"plant.alpha": [0.01]}, "metric": "violation_rate"}, "'violation_rate_runs' (share of runs) or"),
+    ({"params": {"plant.alpha": [0.01]}, "metric": "max_e1"}, "metric must be one of"),
+    ({"params": {"plant.alpha": [0.01]}, "controllers": ["anfc", "lqr"]}, "unknown controller 'lqr'"),
 ])
 def test_bad_sweep_configs(d, needle):
     with pytest.raises(ValueError, match="sweep config") as exc:
@@ -121,7 +140,15 @@ def test_sweep_end_to_end(sweep_run):
         s = json.load(fh)
     assert s["params"] == ["anfc.k[0]", "plant.alpha"] and len(s["points"]) == 4
     assert [p["values"] for p in s["points"]][1] == {"anfc.k[0]": 0.8, "plant.alpha": 0.02}
-    assert os.path.getsize(os.path.join(out, "heatmap.png")) > 10_000
+    import matplotlib.image as mpimg
+    img = mpimg.imread(os.path.join(out, "heatmap.png"))
+    assert img.shape[1] > 2 * img.shape[0] > 300  # two heat maps side by side (anfc, pid)
+    assert s["metric"] == "violation_rate_runs"
+    for e in s["points"]:
+        for c in ("anfc", "pid"):
+            rs = [r for r in rows if r["point"] == e["point"] and r["controller"] == c]
+            assert e[c]["violation_rate_runs"] == np.mean([r["violation_fraction"] > 0 or r["diverged"] for r in rs])
+            assert e[c]["max_abs_e1_max"] == max(r["max_abs_e1"] for r in rs)
     by = {(r["controller"], r["point"], r["ref"]): r for r in rows}
     # PID does not see anfc.k[0]: equal rows; ANFC does: different rows
     assert by[("pid", 0, 0)]["max_abs_e1"] == pytest.approx(by[("pid", 2, 0)]["max_abs_e1"], rel=1e-12)
