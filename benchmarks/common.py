@@ -87,6 +87,30 @@ def _git() -> dict:
         return {}
 
 
+def commit_available(commit: str) -> bool:
+    """True if ``commit`` is in the local git history (False in an sdist, a shallow clone or without git)."""
+    import subprocess
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        r = subprocess.run(["git", "-C", root, "cat-file", "-e", f"{commit}^{{commit}}"], capture_output=True)
+    except OSError:
+        return False
+    return r.returncode == 0
+
+
+def extract_commit(commit: str) -> str:
+    """``anfc_jax`` as of ``commit`` (``git archive``) unpacked as the package ``anfc_orig`` in a
+    new temporary folder; returns the folder, to be put on sys.path."""
+    import subprocess
+    import tempfile
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    tmp = tempfile.mkdtemp(prefix="anfc_orig_")
+    arch = subprocess.run(["git", "-C", root, "archive", commit, "anfc_jax"], stdout=subprocess.PIPE, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", tmp], input=arch, check=True)
+    os.rename(os.path.join(tmp, "anfc_jax"), os.path.join(tmp, "anfc_orig"))
+    return tmp
+
+
 def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as fh:

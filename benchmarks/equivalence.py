@@ -17,20 +17,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import subprocess
 import sys
-import tempfile
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
+sys.path.insert(0, HERE)
 
-
-def extract(commit: str) -> str:
-    tmp = tempfile.mkdtemp(prefix="anfc_orig_")
-    arch = subprocess.run(["git", "-C", ROOT, "archive", commit, "anfc_jax"], stdout=subprocess.PIPE, check=True).stdout
-    subprocess.run(["tar", "-x", "-C", tmp], input=arch, check=True)
-    os.rename(os.path.join(tmp, "anfc_jax"), os.path.join(tmp, "anfc_orig"))
-    return tmp
+from common import commit_available, extract_commit  # noqa: E402
 
 
 def _rel(a, b):
@@ -44,10 +38,14 @@ def main(argv=None):
     ap.add_argument("--commit", default="d27640b")
     ap.add_argument("--horizon", type=float, default=2.0)
     a = ap.parse_args(argv)
+    if not commit_available(a.commit):
+        print(f"skipped: commit {a.commit} (the original core) is not in the local git history (an sdist or a "
+              f"shallow clone); `git fetch --unshallow` brings it", file=sys.stderr)
+        return 0
     import jax
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    sys.path.insert(0, extract(a.commit))
+    sys.path.insert(0, extract_commit(a.commit))
     o_ctrl = importlib.import_module("anfc_orig.controllers")
     o_plant = importlib.import_module("anfc_orig.plant")
     o_ref = importlib.import_module("anfc_orig.references")

@@ -1,0 +1,157 @@
+"""Benchmark report: ratios and targets from the records (``summarise``), the Markdown table
+(``table``) and the table block of benchmarks/README.md (``update_readme``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from workers import log
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+
+def _find(recs, **kw):
+    return [r for r in recs if all(r.get(k) == v for k, v in kw.items())]
+
+
+def _fmt(v, spec=".3g"):
+    return "—" if v is None or v != v else format(v, spec)
+
+
+def summarise(recs):
+    """Ratios and targets computed from the records."""
+    s = {"ratios_jax_over_numpy": [], "targets": {}}
+    for dtype in ("float64", "float32"):
+        loop = _find(recs, section="numpy", impl="numpy-loop", dtype=dtype)
+        for r in _find(recs, section="forward", controller="anfc", dtype=dtype):
+            vec = _find(recs, section="numpy", impl="numpy-vectorised", dtype=dtype, batch=r["batch"])
+            s["ratios_jax_over_numpy"].append({
+                "dtype": dtype, "batch": r["batch"], "jax_steps_per_second": r["steps_per_second"],
+                "over_numpy_loop": r["steps_per_second"] / loop[0]["steps_per_second"] if loop else None,
+                "over_numpy_vectorised": r["steps_per_second"] / vec[0]["steps_per_second"] if vec else None})
+    t = s["targets"]
+    f = _find(recs, section="forward", controller="anfc", dtype="float32", batch=4096)
+    d = [r for r in _find(recs, section="devices", batch=4096) if r.get("steps_per_second")]
+    if f:
+        t["anfc_f32_B4096_steps_per_second"] = {"target": 1e7, "value": f[0]["steps_per_second"], "devices": 1,
+                                                 "hit": f[0]["steps_per_second"] >= 1e7}
+    f64 = _find(recs, section="forward", controller="anfc", dtype="float64", batch=512)
+    if f64:  # SPEC §7: "a vmapped float64 forward rollout ran ≈ 2.8e6 steps/s at batch 512": a floor to beat
+        t["anfc_f64_B512_vs_spec_floor"] = {"target": 2.8e6, "value": f64[0]["steps_per_second"],
+                                             "hit": f64[0]["steps_per_second"] >= 2.8e6}
+    if d:
+        best = max(d, key=lambda r: r["steps_per_second"])
+        t["anfc_f32_B4096_steps_per_second_best_devices"] = {"target": 1e7, "value": best["steps_per_second"],
+                                                              "devices": best["devices"], "hit": best["steps_per_second"] >= 1e7}
+    for ratio in s["ratios_jax_over_numpy"]:
+        if ratio["batch"] == 4096 and ratio["dtype"] == "float64":
+            if ratio["over_numpy_loop"] is not None:
+                t["over_numpy_loop_B4096_f64"] = {"target": 100, "value": ratio["over_numpy_loop"],
+                                                  "hit": ratio["over_numpy_loop"] >= 100}
+            if ratio["over_numpy_vectorised"] is not None:
+                t["over_numpy_vectorised_B4096_f64"] = {"target": 5, "value": ratio["over_numpy_vectorised"],
+                                                        "hit": ratio["over_numpy_vectorised"] >= 5}
+    g = [r for r in _find(recs, section="grad", kind="value_and_grad", remat=True) if r.get("grad_over_forward")]
+    if g:
+        big = max(g, key=lambda r: r["steps"])
+        t["grad_over_forward"] = {"target": 4.0, "value": big["grad_over_forward"], "steps": big["steps"],
+                                  "batch": big["batch"], "remat": True, "hit": big["grad_over_forward"] <= 4.0}
+        t["grad_peak_memory_bytes"] = {"target": 2 * 2 ** 30, "steps": big["steps"],
+                                       "xla_bytes": big["memory_xla_grad"].get("total_bytes"),
+                                       "rss_peak_bytes": big.get("rss_peak_bytes"),
+                                       "hit": (big.get("rss_peak_bytes") or 0) <= 2 * 2 ** 30}
+    s["speedup_over_original_core"] = []
+    for r in _find(recs, section="original"):
+        cur = _find(recs, section="forward", controller="anfc", dtype=r["dtype"], batch=r["batch"])
+        if cur:
+            s["speedup_over_original_core"].append({"dtype": r["dtype"], "batch": r["batch"], "original": r["steps_per_second"],
+                                                    "current": cur[0]["steps_per_second"],
+                                                    "speedup": cur[0]["steps_per_second"] / r["steps_per_second"]})
+    c = _find(recs, section="check")
+    if c:
+        t["numpy_agreement"] = {"tol": c[0]["tol"], "value": max(r["max_abs_state_error"] for r in c),
+                                "hit": all(r["passed"] for r in c)}
+    return s
+
+
+def table(env, recs, summary) -> str:
+    L = [f"jax {env['jax']} / jaxlib {env['jaxlib']}, {env['platform']} '{env['device']}' ×{env['device_count']}, "
+         f"{env['cpu_count']} cores ({env['cpu_model']}), XLA_FLAGS='{env['xla_flags']}', load avg {env['loadavg'][0]:.1f}, "
+         f"commit {env.get('git_commit', '?')}" + (f" + uncommitted {', '.join(env['git_uncommitted_core'])}"
+                                                  if env.get("git_uncommitted_core") else ""),
+         ""]
+    L.append("| section | impl | controller | dtype | B | T | N | dev | seconds | steps/s | compile s |")
+    L.append("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for r in recs:
+        if "error" in r:
+            L.append(f"| {r['section']} | ERROR: {r['error']} ({r.get('dtype')}) |")
+        elif r.get("section") in ("forward", "numpy", "reservoir", "devices", "original"):
+            L.append(f"| {r['section']} | {r['impl']} | {r['controller']} | {r['dtype']} | {r['batch']} | {r['steps']} | "
+                     f"{r['reservoir_size']} | {r['devices']} | {_fmt(r['seconds'], '.3f')} | {_fmt(r['steps_per_second'])} | "
+                     f"{_fmt(r.get('compile_seconds'), '.1f')} |")
+    ratios = summary["ratios_jax_over_numpy"]
+    if ratios:
+        L += ["", "| dtype | B | JAX ANFC steps/s | JAX / NumPy loop | JAX / NumPy vectorised |", "|---|---:|---:|---:|---:|"]
+        for q in ratios:
+            L.append(f"| {q['dtype']} | {q['batch']} | {_fmt(q['jax_steps_per_second'])} | {_fmt(q['over_numpy_loop'], '.0f')} | "
+                     f"{_fmt(q['over_numpy_vectorised'], '.1f')} |")
+    ops = _find(recs, section="ops")
+    if ops:
+        L += ["", "| op (ns per element, 4096) | dtype | XLA:CPU | NumPy |", "|---|---|---:|---:|"]
+        for r in ops:
+            L.append(f"| {r['op']} | {r['dtype']} | {r['ns_per_element']:.2f} | {r['numpy_ns_per_element']:.2f} |")
+    if summary.get("speedup_over_original_core"):
+        L += ["", "| dtype | B | original core steps/s | current steps/s | speed-up |", "|---|---:|---:|---:|---:|"]
+        for q in summary["speedup_over_original_core"]:
+            L.append(f"| {q['dtype']} | {q['batch']} | {_fmt(q['original'])} | {_fmt(q['current'])} | {q['speedup']:.2f} |")
+    g = _find(recs, section="grad")
+    if g:
+        L += ["", "| T | B | remat | forward s | value_and_grad s | ratio | XLA buffers MiB | peak RSS MiB |",
+              "|---:|---:|---|---:|---:|---:|---:|---:|"]
+        for r in _find(recs, section="grad", kind="value_and_grad"):
+            fw = [q for q in _find(recs, section="grad", kind="forward", steps=r["steps"], remat=r["remat"])]
+            xla = r["memory_xla_grad"].get("total_bytes")
+            L.append(f"| {r['steps']} | {r['batch']} | {r['remat']} | {_fmt(fw[0]['seconds'] if fw else None, '.3f')} | "
+                     f"{_fmt(r['seconds'], '.3f')} | {_fmt(r.get('grad_over_forward'), '.2f')} | "
+                     f"{_fmt(xla / 2 ** 20 if xla else None, '.0f')} | "
+                     f"{_fmt(r['rss_peak_bytes'] / 2 ** 20 if r.get('rss_peak_bytes') else None, '.0f')} |"
+                     + (f" skipped: {r['skipped']}" if r.get("skipped") else ""))
+    c = _find(recs, section="check")
+    if c:
+        L += ["", "| check | controller | references | B | T | max abs state error | tol | passed |", "|---|---|---|---:|---:|---:|---:|---|"]
+        for r in c:
+            L.append(f"| numpy vs jax | {r['controller']} | {r['references']} | {r['batch']} | {r['steps']} | "
+                     f"{r['max_abs_state_error']:.2e} | {r['tol']:g} | {r['passed']} |")
+    if summary["targets"]:
+        L += ["", "| target | value | goal | hit |", "|---|---:|---:|---|"]
+        for k, v in summary["targets"].items():
+            val = v.get("value", v.get("rss_peak_bytes"))
+            goal = v.get("target", v.get("tol"))
+            L.append(f"| {k} | {_fmt(val)} | {_fmt(goal)} | {v['hit']} |")
+    return "\n".join(L)
+
+
+def update_readme(path):
+    """Replace the text between the table markers of benchmarks/README.md by the table of ``path``."""
+    with open(path) as fh:
+        d = json.load(fh)
+    readme = os.path.join(HERE, "README.md")
+    with open(readme) as fh:
+        text = fh.read()
+    start, end = "<!-- table:start -->", "<!-- table:end -->"
+    if start not in text or end not in text:
+        raise SystemExit(f"{readme}: no {start} ... {end} markers")
+    env = d["environment"]
+    head = (f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(os.path.getmtime(path)))}, mode {env.get('mode')}, "
+            f"{env.get('wall_seconds', 0):.0f} s, load average {env['loadavg'][0]:.1f} at start and "
+            f"{env.get('loadavg_end', [float('nan')])[0]:.1f} at the end (from `{os.path.relpath(path, ROOT)}`).")
+    new = text[:text.index(start) + len(start)] + "\n" + head + "\n\n" + d["table"] + "\n" + text[text.index(end):]
+    tmp = readme + f".tmp{os.getpid()}"
+    with open(tmp, "w") as fh:
+        fh.write(new)
+    os.replace(tmp, readme)
+    log(f"updated {readme}")
+    return 0
