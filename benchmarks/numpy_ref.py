@@ -176,6 +176,47 @@ def dsc_law(p, ups, Phi, W, beta, x, t, xd, h, funnel_on, recovery, gain_form):
 
 # ----------------------------------------------------------------------------- the loop
 
+class _Metrics:
+    """Online run metrics, the same definitions as anfc_jax.sim.metrics: statistics stop once
+    diverged (the sample that diverges included), later samples count as violations, and a
+    statistic with no live sample behind it is NaN."""
+
+    def __init__(self, B, dtype):
+        z = lambda *shape: np.zeros((B, *shape), dtype)
+        self.n_live, self.n_after, self.s_e1sq, self.s_e1sq_after = z(), z(), z(), z()
+        self.max_e1, self.max_e1_after, self.peak_u = z(), z(), z()
+        self.viol, self.max_depth = z(4), z(4)
+        self.t_div = np.full(B, np.inf, dtype)
+        self.dtype = dtype
+
+    def update(self, t, after, e, over, u, div_new):
+        live = ~div_new
+        lf = live.astype(self.dtype)
+        after = after * lf
+        e1 = e[:, 0]
+        ae = np.abs(e1)
+        self.n_live += lf
+        self.n_after += after
+        self.s_e1sq += lf * e1 * e1
+        self.s_e1sq_after += after * e1 * e1
+        self.max_e1 = np.maximum(self.max_e1, lf * ae)
+        self.max_e1_after = np.maximum(self.max_e1_after, after * ae)
+        self.viol += np.where(live[:, None], over >= 0.0, 1.0)
+        self.max_depth = np.maximum(self.max_depth, lf[:, None] * np.maximum(over, 0.0))
+        self.peak_u = np.maximum(self.peak_u, lf * np.abs(u))
+        self.t_div = np.where(div_new & ~np.isfinite(self.t_div), t, self.t_div)
+
+    def finish(self, n_steps) -> dict:
+        live = lambda v: np.where(self.n_live > 0, v, np.nan)
+        after = lambda v: np.where(self.n_after > 0, v, np.nan)
+        return {"max_abs_e1": live(self.max_e1), "max_abs_e1_after": after(self.max_e1_after),
+                "rms_e1": live(np.sqrt(self.s_e1sq / np.maximum(self.n_live, 1.0))),
+                "rms_e1_after": after(np.sqrt(self.s_e1sq_after / np.maximum(self.n_after, 1.0))),
+                "violation_fraction_per_surface": self.viol / n_steps,
+                "max_violation_depth_per_surface": np.where(self.n_live[:, None] > 0, self.max_depth, np.nan),
+                "peak_abs_u": live(self.peak_u), "diverged": np.isfinite(self.t_div), "t_diverged": self.t_div}
+
+
 def simulate(p, plant, ref, spec, n_steps, h=1e-3, substeps=2, ctd_substeps=1, funnel_on=True,
              recovery=True, gain_form="derived", transient=2.0, div_bound=1e3, div_error=1.0,
              x0=None, record=False, dtype=np.float64) -> Out:
@@ -192,17 +233,7 @@ def simulate(p, plant, ref, spec, n_steps, h=1e-3, substeps=2, ctd_substeps=1, f
     _, _, alphas, _, _, _ = dsc_law(p, ups, X, W, beta0, x, dtype(0.0), xd, h, funnel_on, recovery, gain_form)
     th, up, beta = alphas.copy(), ups.copy(), beta0
     div = np.zeros(B, bool)
-    # online metrics (same definitions as anfc_jax.metrics)
-    n_live = np.zeros(B, dtype)
-    n_after = np.zeros(B, dtype)
-    s_e1sq = np.zeros(B, dtype)
-    s_e1sq_after = np.zeros(B, dtype)
-    max_e1 = np.zeros(B, dtype)
-    max_e1_after = np.zeros(B, dtype)
-    viol = np.zeros((B, 4), dtype)
-    max_depth = np.zeros((B, 4), dtype)
-    peak_u = np.zeros(B, dtype)
-    t_div = np.full(B, np.inf, dtype)
+    acc = _Metrics(B, dtype)
     traj, u_rec, e_rec = ([], [], []) if record else (None, None, None)
     u_max = plant.u_max
     for k in range(n_steps):
@@ -236,33 +267,12 @@ def simulate(p, plant, ref, spec, n_steps, h=1e-3, substeps=2, ctd_substeps=1, f
         e = np.where(np.isfinite(e), e, 0.0)
         u = np.where(np.isfinite(u), u, 0.0)
         F = spec.phi0 * np.exp(-spec.a * t) + spec.phiinf
-        over = np.abs(e) - F
-        # statistics stop once diverged (the sample that diverges included); later samples count
-        # as violations (anfc_jax.metrics)
-        live = ~div_new
-        lf = live.astype(dtype)
-        after = dtype(t >= transient) * lf
-        ae = np.abs(e[:, 0])
-        n_live += lf
-        n_after += after
-        s_e1sq += lf * e[:, 0] * e[:, 0]
-        s_e1sq_after += after * e[:, 0] * e[:, 0]
-        max_e1 = np.maximum(max_e1, lf * ae)
-        max_e1_after = np.maximum(max_e1_after, after * ae)
-        viol += np.where(live[:, None], over >= 0.0, 1.0)
-        max_depth = np.maximum(max_depth, lf[:, None] * np.maximum(over, 0.0))
-        peak_u = np.maximum(peak_u, lf * np.abs(u))
-        t_div = np.where(div_new & ~np.isfinite(t_div), t, t_div)
+        acc.update(t, dtype(t >= transient), e, np.abs(e) - F, u, div_new)
         div = div_new
         if record:
             u_rec.append(u)
             e_rec.append(e)
-    metrics = {"max_abs_e1": max_e1, "max_abs_e1_after": max_e1_after,
-               "rms_e1": np.sqrt(s_e1sq / np.maximum(n_live, 1.0)),
-               "rms_e1_after": np.sqrt(s_e1sq_after / np.maximum(n_after, 1.0)),
-               "violation_fraction_per_surface": viol / n_steps,
-               "max_violation_depth_per_surface": max_depth, "peak_abs_u": peak_u, "diverged": div,
-               "t_diverged": t_div}
+    metrics = acc.finish(n_steps)
     if record:
         return Out(x, metrics, np.stack(traj), np.stack(u_rec), np.stack(e_rec))
     return Out(x, metrics, None, None, None)

@@ -13,6 +13,13 @@ and writes {"environment", "records", "summary"} to FILE.json. Sections:
 - grad:      value_and_grad time over forward time and peak memory against T, ± remat
 - reservoir: ANFC forward for reservoir sizes N
 - devices:   the batch sharded over 1 and 2 devices (virtual CPU devices on a CPU host)
+- original:  the ANFC forward workload on the core as of commit d27640b (from git), for the
+             speed-up; skipped with a message where that commit is not in the local history
+- ops:       ns per element of the transcendental functions, XLA:CPU vs NumPy
+
+Layout: this file holds the configurations, the orchestration (one worker process per
+section and dtype) and the CLI; ``workers.py`` the workers, ``report.py`` the summary,
+table and README block, ``common.py`` the timing protocol and environment record.
 """
 from __future__ import annotations
 
