@@ -50,6 +50,8 @@ def test_apply_reaches_the_right_presets():
     assert out["anc"].anc.lam[1][2] == 99.0 and out["anc"].anc.lam[1][1] == d.anc.lam[1][1]
     assert out["anc"].anc.lam[0][2] == d.anc.lam[0][2]
     assert out["anfc"].esn.rho == 0.5 and out["pid"].esn.rho == d.esn.rho
+    zero = sweep.apply(base, _sw({"plant.alpha": [0.0]}), [0.0])  # no gap: r is left alone, no division by 0
+    assert zero["anc"].plant.alpha == 0.0 and zero["anc"].plant.r == d.plant.r
     whole = sweep.apply(base, _sw({"anfc.phiinf": [0.05]}), [0.05])
     assert whole["anfc"].anfc.phiinf == (0.05,) * 4
 

@@ -1,6 +1,8 @@
 """Checks of user-given name lists (reference families, plant draws, controllers)."""
 from __future__ import annotations
 
+from ..sim import controllers
+
 
 def check_names(what: str, noun: str, names, allowed) -> tuple:
     """A non-empty tuple of distinct names from ``allowed``, or ValueError saying which is wrong."""
@@ -17,8 +19,6 @@ def check_names(what: str, noun: str, names, allowed) -> tuple:
 
 def check_controllers(what: str, names) -> tuple:
     """Distinct registered controller names (``anfc_jax.sim.controllers.names()``), in registry order."""
-    from ..sim import controllers
-
     allowed = controllers.names()
     names = check_names(what, "controller", names, allowed)
     return tuple(c for c in allowed if c in names)

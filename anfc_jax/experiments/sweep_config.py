@@ -290,8 +290,8 @@ def apply_one(p, sw: Sweep, values, ctl: str):
         cur = sec.get(par.field, getattr(_section(p, par.section), par.field))
         sec[par.field] = _set(cur, par.index, v)
     plant = changes.get("plant", {})
-    if "alpha" in plant and "r" not in plant and p.plant.alpha > 0:
-        plant["r"] = p.plant.r * p.plant.alpha / plant["alpha"]  # keep r·α, the backlash shape
+    if "alpha" in plant and "r" not in plant and p.plant.alpha > 0 and plant["alpha"] > 0:
+        plant["r"] = p.plant.r * p.plant.alpha / plant["alpha"]  # keep r·α, the backlash shape (α = 0: no gap, r unused)
     return p.replace(**{s: _replaced(_section(p, s), c) for s, c in changes.items()})
 
 
