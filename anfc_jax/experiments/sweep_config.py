@@ -50,19 +50,32 @@ from .names import check_controllers
 CONTROLLERS = controllers.names()
 
 TOP_KEYS = ("mode", "samples", "seed", "controllers", "n_refs", "families", "plants", "plant_variation",
-            "horizon", "transient", "preset", "preset_anfc", "preset_anc", "preset_pid", "metric", "params")
+            "horizon", "transient", "preset", *(f"preset_{c}" for c in CONTROLLERS), "metric", "params")
 _FUNNEL = ("phi0", "phiinf", "a", "rec_eps", "rec_tau")
 _DSC_FIELDS = tuple(f.name for f in dataclasses.fields(DSCSpec))
+_DSC_SECTIONS = tuple(controllers.get(c).section for c in CONTROLLERS if controllers.get(c).dsc)
 SECTIONS = {
     "plant": PlantParams._fields,
     "model": ModelParams._fields,
     "pid": PIDParams._fields,
-    "anfc": _DSC_FIELDS,
-    "anc": tuple(f for f in _DSC_FIELDS if f not in _FUNNEL),
+    # a DSC design without funnels of its own (ANC) takes none of the funnel fields
+    **{controllers.get(c).section: tuple(f for f in _DSC_FIELDS if controllers.get(c).own_funnel or f not in _FUNNEL)
+       for c in CONTROLLERS if controllers.get(c).dsc},
     "esn": ("rho", "input_gain", "C", "leak", "input_scale"),
 }
-AFFECTS = {"plant": CONTROLLERS, "model": ("anfc", "anc"), "pid": ("pid",), "anfc": ("anfc",),
-           "anc": ("anc",), "esn": ("anfc", "anc")}
+
+
+def _readers(section: str) -> tuple:
+    """The controllers whose runs a parameter of ``section`` changes (from the registry)."""
+    entries = [controllers.get(c) for c in CONTROLLERS]
+    if section == "plant":  # the truth plant of every run
+        return CONTROLLERS
+    if section in ("model", "esn"):  # nominal model and reservoir of the DSC designs
+        return tuple(e.name for e in entries if e.dsc)
+    return tuple(e.name for e in entries if e.section == section)
+
+
+AFFECTS = {s: _readers(s) for s in SECTIONS}
 _NAME = re.compile(r"^([a-z]+)\.([A-Za-z_0-9]+)((?:\[\d+\])*)$")
 
 
@@ -133,7 +146,7 @@ def parse_name(name: str) -> tuple:
         _err(f"unknown parameter name {name!r}; allowed: {allowed} (vectors may take [i])")
     section, field = m.group(1), m.group(2)
     index = tuple(int(i) for i in re.findall(r"\[(\d+)\]", m.group(3)))
-    vector = section in ("anfc", "anc") and field not in ("rec_eps", "rec_tau") or field == "input_scale"
+    vector = section in _DSC_SECTIONS and field not in ("rec_eps", "rec_tau") or field == "input_scale"
     size = {"gamma": 2, "sigma": 2}.get(field, 4)
     max_dims = 2 if field == "lam" else 1
     if index and not vector:
@@ -272,7 +285,7 @@ def _set(cur, index, value):
 
 
 def _section(p, section: str):
-    return {"plant": p.plant, "model": p.model, "pid": p.pid, "anfc": p.anfc, "anc": p.anc, "esn": p.esn}[section]
+    return getattr(p, section)  # the preset's tables carry the section names
 
 
 def _replaced(obj, changes: dict):
