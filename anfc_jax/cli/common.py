@@ -5,6 +5,8 @@ import argparse
 import os
 import sys
 
+from ..config.fields import check_names  # noqa: F401  (re-export until experiments/ imports it from config)
+
 
 class UsageError(ValueError):
     """Bad input detected by a CLI (same handling as ValueError)."""
@@ -41,16 +43,3 @@ def prepare_out(path: str) -> str:
         raise ValueError(f"--out {path!r} exists and is not a directory")
     os.makedirs(path, exist_ok=True)
     return path
-
-
-def check_names(what: str, noun: str, names, allowed) -> tuple:
-    """A non-empty tuple of distinct names from ``allowed``, or ValueError saying which is wrong."""
-    names = tuple(names)
-    if not names:
-        raise ValueError(f"{what}: give at least one of {list(allowed)}")
-    for n in names:
-        if n not in allowed:
-            raise ValueError(f"unknown {noun} {n!r}; choose from {list(allowed)}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"{what}: each {noun} at most once, got {list(names)}")
-    return names

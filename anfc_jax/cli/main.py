@@ -13,24 +13,22 @@ import tomllib
 import numpy as np
 
 from .. import io
-from ..config import presets
+from ..config import presets, run, schema
+from ..sim import controllers
+from ..sim.references import PAPER_CASES
 from . import common as cliutil
 
 CASE_TITLES = {"case1": "Case 1: $x_d = 7\\sin(2\\pi t/4)$", "case2": "Case 2: $x_d = 9\\sin(2\\pi t/6)$"}
-RUN_KEYS = ("controller", "case", "x0", "reference")
-REF_KINDS = {
-    "sine": ("amplitude", "period", "phase"),
-    "multisine": ("amplitudes", "periods", "phases"),
-    "chirp": ("amplitude", "f0", "f1", "T"),
-    "p2p": ("moves", "offset"),
-}
 
 
 def _with_horizon(p: presets.Preset, horizon) -> presets.Preset:
+    """The preset with --horizon (seconds) applied, validated."""
     if horizon is not None:
-        if not horizon > 0:
-            raise ValueError(f"--horizon must be > 0 seconds, got {horizon!r}")
-        p = p.replace(sim=p.sim.replace(horizon=float(horizon)))
+        try:
+            h = schema.check("sim.horizon", horizon)
+        except ValueError as exc:
+            raise ValueError(f"--horizon: {exc}") from None
+        p = p.replace(sim=p.sim.replace(horizon=h))
     return p.validate()
 
 
@@ -51,7 +49,7 @@ def _summary(m: dict, controller: str, transient: float) -> dict:
     if m["diverged"] and m["t_diverged"] is not None and m["t_diverged"] <= transient:
         # no live sample after the transient: statistics there are undefined, not 0
         out[f"max_abs_e1_after_{transient:g}s"] = out["iae_e1_after"] = None
-    if controller == "anfc":
+    if controllers.get(controller).own_funnel:
         out["violation_fraction_per_surface"] = m["violation_fraction_per_surface"]
         out["max_violation_depth_per_surface"] = m["max_violation_depth_per_surface"]
     return out
@@ -94,7 +92,7 @@ def _run_one(preset: presets.Preset, controller: str, ref, x0=None):
     from ..sim.rollout import check_initial_errors, rollout
 
     params = preset.params(controller)
-    if controller == "anfc":
+    if controllers.get(controller).own_funnel:  # x0 and the reference must start inside its funnels
         check_initial_errors(params, ref, preset.sim, x0)
     return rollout(controller, params, preset.plant, ref, preset.spec, preset.sim, x0=x0)
 
@@ -109,7 +107,7 @@ def cmd_reproduce(args) -> int:
     preset = _with_horizon(presets.load(args.preset), args.horizon)
     out = cliutil.prepare_out(args.out)
     table, records = {}, {}
-    jobs = [(case, c) for case in references.PAPER_CASES for c in ("anfc", "anc", "pid")]
+    jobs = [(case, c) for case in references.PAPER_CASES for c in controllers.names()]
     for case, c in tqdm(jobs, desc="reproduce", unit="run", file=sys.stderr):
         ref = references.paper_case(case, preset.ramp)
         res = _run_one(preset, c, ref)
@@ -127,85 +125,29 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
-def _num(where, v):
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ValueError(f"{where} must be a number, got {v!r}")
-    return float(v)
-
-
-def reference_from_dict(d: dict, ramp: float):
-    """A reference from a [run.reference] table: kind = sine | multisine | chirp | p2p."""
-    from ..sim import references
-
-    if not isinstance(d, dict):
-        raise ValueError(f"run.reference must be a table, got {d!r}")
-    kind = d.get("kind")
-    if kind not in REF_KINDS:
-        raise ValueError(f"run.reference.kind must be one of {sorted(REF_KINDS)}, got {kind!r}")
-    allowed = REF_KINDS[kind] + ("kind", "ramp")
-    unknown = sorted(set(d) - set(allowed))
-    if unknown:
-        raise ValueError(f"unknown key run.reference.{unknown[0]} for kind {kind!r}; allowed: {sorted(allowed)}")
-    ramp = _num("run.reference.ramp", d.get("ramp", ramp))
-    if kind == "sine":
-        return references.sine(_num("run.reference.amplitude", d.get("amplitude", 7.0)),
-                               _num("run.reference.period", d.get("period", 4.0)),
-                               _num("run.reference.phase", d.get("phase", 0.0)), ramp=ramp)
-    if kind == "multisine":
-        return references.multisine(d.get("amplitudes", []), d.get("periods", []), d.get("phases"), ramp=ramp)
-    if kind == "chirp":
-        return references.chirp(*(_num(f"run.reference.{k}", d.get(k, dv)) for k, dv in
-                                  (("amplitude", 1.0), ("f0", 0.1), ("f1", 2.0), ("T", 10.0))), ramp=ramp)
-    return references.point_to_point(d.get("moves", []), _num("run.reference.offset", d.get("offset", 0.0)))
-
-
 def _load_config(args):
-    """(preset, controller, ref, x0) from --config FILE.toml (a preset plus an optional [run])."""
-    from ..sim import references
-
+    """(preset, RunSpec) from --preset/--horizon, or --config FILE.toml (a preset plus an optional [run])."""
     if args.config is None:
-        preset = _with_horizon(presets.load(args.preset), args.horizon)
-        run = {}
-    else:
-        try:
-            with open(args.config, "rb") as fh:
-                d = tomllib.load(fh)
-        except OSError as exc:
-            raise ValueError(f"cannot read --config {args.config!r}: {exc.strerror}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"--config {args.config!r} is not valid TOML: {exc}") from None
-        run = d.pop("run", {})
-        if not isinstance(run, dict):
-            raise ValueError(f"[run] must be a table, got {run!r}")
-        unknown = sorted(set(run) - set(RUN_KEYS))
-        if unknown:
-            raise ValueError(f"unknown key run.{unknown[0]}; allowed keys of [run]: {sorted(RUN_KEYS)}")
-        base = presets.load(args.preset) if args.preset != "default" else None
-        preset = _with_horizon(presets.from_dict(d, base), args.horizon)
-    controller = args.controller or run.get("controller", "anfc")
-    if controller not in ("anfc", "anc", "pid"):
-        raise ValueError(f"controller must be one of ['anc', 'anfc', 'pid'], got {controller!r}")
-    if "reference" in run and "case" in run:
-        raise ValueError("[run] takes either case or reference, not both")
-    if "reference" in run:
-        ref = reference_from_dict(run["reference"], preset.ramp)
-    else:
-        ref = references.paper_case(args.case or run.get("case", "case1"), preset.ramp)
-    x0 = run.get("x0")
-    if x0 is not None:
-        if not (isinstance(x0, list) and len(x0) == 4):
-            raise ValueError(f"run.x0 must be a list of 4 numbers [θl, θ̇l, θm, θ̇m], got {x0!r}")
-        x0 = np.array([_num(f"run.x0[{i}]", v) for i, v in enumerate(x0)])
-    return preset, controller, ref, x0
+        return _with_horizon(presets.load(args.preset), args.horizon), run.parse_run(
+            {}, args.controller, args.case)
+    text = io.read_text(args.config, "--config")
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"--config {args.config!r} is not valid TOML: {exc}") from None
+    spec = run.parse_run(d.pop("run", {}), args.controller, args.case)
+    base = presets.load(args.preset) if args.preset != "default" else None
+    return _with_horizon(presets.from_dict(d, base), args.horizon), spec
 
 
 def cmd_simulate(args) -> int:
     from ..sim import metrics
 
     cliutil.enable_x64(args.dtype)
-    preset, controller, ref, x0 = _load_config(args)
+    preset, spec = _load_config(args)
+    controller, ref = spec.controller, spec.ref(preset.ramp)
     out = cliutil.prepare_out(args.out)
-    res = _run_one(preset, controller, ref, None if x0 is None else np.asarray(x0))
+    res = _run_one(preset, controller, ref, None if spec.x0 is None else np.asarray(spec.x0, float))
     r = res.record
     io.write_npz(os.path.join(out, "trajectory.npz"), t=r.t, x=r.x, x_d=r.x_d, xd_dot=r.xd_dot, u=r.u,
                  u_cmd=r.u_cmd, e=r.e, F=r.F, viol=r.viol, wnorm=r.wnorm, diverged=r.diverged)
@@ -251,8 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     common(p, "out/simulate")
     p.add_argument("--config", default=None, help="preset TOML with an optional [run] table "
                    "(controller, case or reference, x0)")
-    p.add_argument("--controller", default=None, choices=("anfc", "anc", "pid"))
-    p.add_argument("--case", default=None, choices=("case1", "case2"))
+    p.add_argument("--controller", default=None, choices=controllers.names())
+    p.add_argument("--case", default=None, choices=PAPER_CASES)
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("presets", help="list presets; 'presets show NAME' prints one as TOML")

@@ -7,7 +7,6 @@ steps, substeps, gain form, reservoir size) lives in the frozen, hashable ``SimC
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -128,102 +127,17 @@ class SimConfig:
 
 
 # ----------------------------------------------------------------------------- validation
-
-def _finite(name: str, value) -> None:
-    arr = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-
-
-def _positive(name: str, value) -> None:
-    _finite(name, value)
-    arr = np.asarray(value, dtype=float)
-    if np.any(arr <= 0):
-        raise ValueError(f"{name} must be > 0, got {_fmt(value)}")
-
-
-def _nonneg(name: str, value) -> None:
-    _finite(name, value)
-    if np.any(np.asarray(value, dtype=float) < 0):
-        raise ValueError(f"{name} must be >= 0, got {_fmt(value)}")
-
-
-def _fmt(value) -> str:
-    arr = np.asarray(value)
-    return repr(float(arr)) if arr.ndim == 0 else str(arr.tolist())
-
+# Moved to the one schema, ``anfc_jax.config.schema`` (check_section / validate). These two
+# forwarders stay only until experiments/compare.py and experiments/plant_draws.py call the
+# schema themselves; they import upwards at call time, which the simulator must not do.
 
 def validate_plant(p: PlantParams, where: str = "plant") -> None:
-    for f in p._fields:
-        _finite(f"{where}.{f}", getattr(p, f))
-    for f in ("J_m", "J_l", "k", "u_max", "omega_c", "omega_s"):
-        _positive(f"{where}.{f}", getattr(p, f))
-    for f in ("b_m", "b_l", "alpha", "r", "Fc_m", "Fc_l", "Fs_m", "Fs_l"):
-        _nonneg(f"{where}.{f}", getattr(p, f))
-    if not 0.0 <= p.deadzone <= 1.0:
-        raise ValueError(f"{where}.deadzone must be in [0, 1], got {p.deadzone!r}")
-    if p.alpha > 0 and p.r > 2.0 / p.alpha * (1 + 1e-12):
-        raise ValueError(
-            f"{where}.r must be <= 2/alpha = {2.0 / p.alpha:g} (negative stiffness inside the "
-            f"backlash gap otherwise), got {p.r!r}")
+    from ..config import schema
 
-
-def validate_model(p: ModelParams, where: str) -> None:
-    for f in p._fields:
-        _positive(f"{where}.{f}", getattr(p, f))
-
-
-def validate_esn(p: ESNParams, where: str = "esn") -> None:
-    _finite(f"{where}.W_unit", p.W_unit)
-    _finite(f"{where}.W_in_unit", p.W_in_unit)
-    _finite(f"{where}.input_scale", p.input_scale)
-    _finite(f"{where}.input_gain", p.input_gain)
-    if not 0.0 <= float(p.rho) < 1.0:
-        raise ValueError(f"{where}.rho must be in [0, 1) for the echo-state property, got {p.rho!r}")
-    _positive(f"{where}.C", p.C)
-    _positive(f"{where}.leak", p.leak)
-
-
-def validate_dsc(p: DSCParams, where: str) -> None:
-    _positive(f"{where}.k", p.k)
-    _positive(f"{where}.lam", p.lam)
-    _finite(f"{where}.m", p.m)
-    m = np.asarray(p.m, dtype=float)
-    if np.any((m <= 0) | (m >= 1)):
-        raise ValueError(f"{where}.m must be in (0, 1), got {_fmt(p.m)}")
-    _nonneg(f"{where}.phi0", p.phi0)
-    _positive(f"{where}.phiinf", p.phiinf)
-    _nonneg(f"{where}.a", p.a)
-    _nonneg(f"{where}.gamma", p.gamma)
-    _nonneg(f"{where}.sigma", p.sigma)
-    if not 0.0 < float(p.rec_eps) < 1.0:
-        raise ValueError(f"{where}.rec_eps must be in (0, 1), got {p.rec_eps!r}")
-    _positive(f"{where}.rec_tau", p.rec_tau)
-    for name, n in (("k", (4,)), ("lam", (4, 4)), ("m", (4,)), ("phi0", (4,)), ("phiinf", (4,)),
-                    ("a", (4,)), ("gamma", (2,)), ("sigma", (2,))):
-        if np.shape(getattr(p, name)) != n:
-            raise ValueError(f"{where}.{name} must have shape {n}, got {np.shape(getattr(p, name))}")
-    validate_esn(p.esn, f"{where}.esn")
-    validate_model(p.model, f"{where}.model")
-
-
-def validate_pid(p: PIDParams, where: str = "pid") -> None:
-    for f in p._fields:
-        _nonneg(f"{where}.{f}", getattr(p, f))
+    schema.check_section("plant", p, where)
 
 
 def validate_sim(c: SimConfig, where: str = "sim") -> None:
-    for f in ("h", "horizon", "div_bound", "div_error"):
-        v = getattr(c, f)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"{where}.{f} must be a finite number > 0, got {v!r}")
-    for f in ("substeps", "ctd_substeps"):
-        v = getattr(c, f)
-        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
-            raise ValueError(f"{where}.{f} must be an integer >= 1, got {v!r}")
-    if not (isinstance(c.transient, (int, float)) and 0 <= c.transient < c.horizon):
-        raise ValueError(f"{where}.transient must be in [0, horizon={c.horizon}), got {c.transient!r}")
-    if c.gain_form not in GAIN_FORMS:
-        raise ValueError(f"{where}.gain_form must be one of {GAIN_FORMS}, got {c.gain_form!r}")
-    if c.n_steps < 1:
-        raise ValueError(f"{where}.horizon must be at least one sample h={c.h}, got {c.horizon!r}")
+    from ..config import schema
+
+    schema.check_section("sim", c, where)
