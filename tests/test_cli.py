@@ -60,6 +60,23 @@ def test_presets_listing_and_show(capsys):
     assert cli.main(["presets", "show", "paper"]) == 0
     d = tomllib.loads(capsys.readouterr().out)
     assert d["anfc"]["k"] == [2.0, 4.0, 8.0, 3.0] and d["sim"]["gain_form"] == "paper"
+    assert d["anfc"]["lam"] == [1.5, 12.0, 15.0, 8.0] and d["sensor"]["speed"] == "exact"
+
+
+def test_simulate_run_table_chirp_and_command_line_override(tmp_path):
+    from anfc_jax.sim import references
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('[sim]\nhorizon = 0.25\ntransient = 0.1\n'
+                   '[run]\ncontroller = "anfc"\nreference = { kind = "chirp", amplitude = 0.5, f0 = 1.0, '
+                   'f1 = 3.0, T = 0.25, ramp = 0.1 }\n')
+    out = tmp_path / "sim"
+    assert cli.main(["simulate", "--config", str(cfg), "--controller", "pid", "--out", str(out)]) == 0
+    z = np.load(out / "trajectory.npz")
+    ref = references.chirp(0.5, 1.0, 3.0, 0.25, ramp=0.1)
+    want = np.array([float(references.value(ref, t)) for t in z["t"]])
+    np.testing.assert_allclose(z["x_d"], want, atol=1e-12)
+    assert "violation_fraction_per_surface" not in json.loads((out / "metrics.json").read_text())  # PID ran
 
 
 @pytest.mark.parametrize("argv_tail,toml,needle", [
@@ -69,6 +86,11 @@ def test_presets_listing_and_show(capsys):
     ([], "[sim]\nh = 0.0\n", "sim.h"),
     ([], "[plant]\nstiffness = 3.0\n", "plant.stiffness"),
     ([], "[run]\nreference = { kind = \"sine\", amplitude = 7.0, period = 4.0, ramp = 0.0 }\n", "e2(0)"),
+    ([], "[run]\nx0 = [0.0, 0.0]\n", "run.x0 must be a list of 4 numbers"),
+    ([], "[run]\ncontroller = \"lqr\"\n", "run.controller must be one of"),
+    ([], "[run]\nreference = { kind = \"sine\", amp = 7.0 }\n", "unknown key run.reference.amp"),
+    ([], "[sensor]\nspeed = \"magic\"\n", "sensor.speed must be one of"),
+    ([], "[anfc]\nk = []\n", "anfc.k must be a number or a list of 4 numbers, got []"),
     (["--horizon", "-1"], "", "--horizon"),
     ([], "[anfc\n", "not valid TOML"),
 ])
