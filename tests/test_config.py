@@ -5,7 +5,6 @@ value; every built-in preset (and presets with awkward strings and random valid 
 round-trip through the TOML writer to an equal preset.
 """
 import dataclasses
-import math
 import tomllib
 
 import hypothesis.strategies as st
@@ -330,3 +329,20 @@ def test_bad_run_table(d, message):
     with pytest.raises(ValueError) as exc:
         run.parse_run(d)
     assert str(exc.value).startswith(message), str(exc.value)
+
+
+def test_with_values_sets_entries_like_a_toml_table():
+    p = presets.get("default")
+    q = schema.with_values(p, {"anfc.k[0]": 30, "anfc.lam[1][2]": 900.0, "anc.k": 5.0, "plant.alpha": 0.02,
+                               "plant.r": 100.0, "sim.ramp": 0.5, "sensor.delay": 2})
+    lam = [list(r) for r in p.anfc.lam]
+    lam[1][2] = 900.0
+    want = presets.from_dict({"anfc": {"k": [30.0, *p.anfc.k[1:]], "lam": lam}, "anc": {"k": [5.0] * 4},
+                              "plant": {"alpha": 0.02, "r": 100.0}, "sim": {"ramp": 0.5}, "sensor": {"delay": 2}},
+                             base=p)
+    assert q == want and q.anfc.k[1:] == p.anfc.k[1:] and q.ramp == 0.5
+    assert p == presets.get("default")  # the base is not touched
+    with pytest.raises(ValueError, match=r"^anfc\.k\[0\] must be > 0, got -1$"):
+        schema.with_values(p, {"anfc.k[0]": -1})
+    with pytest.raises(ValueError, match=r"^plant\.r must be <= 2/alpha = 100"):
+        schema.with_values(p, {"plant.alpha": 0.02})  # r = 200 is now beyond the smooth dead zone

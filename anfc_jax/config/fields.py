@@ -68,13 +68,6 @@ class Field:
             return [[float(x) for x in row] for row in np.asarray(v, float)]
         return v
 
-    def describe(self) -> str:
-        """What is allowed, in words (``anfc presets`` docs, errors of a whole table)."""
-        what = {"vector": f"{self.n} numbers", "matrix": f"{self.n}×{self.n} numbers",
-                "choice": f"one of {list(self.choices)}"}.get(self.kind, self.kind)
-        rng = self.range or (self.elem.range if isinstance(self.elem, Field) else "")
-        return " ".join(x for x in (what, rng, f"[{self.unit}]" if self.unit else "") if x)
-
 
 # ------------------------------------------------------------------------------ constructors
 

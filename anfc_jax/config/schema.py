@@ -21,8 +21,13 @@ API (presets, ``anfc simulate``'s [run], sweeps, ``anfc-tune`` options and studi
     cross_check(section, values, where=None)   r <= 2/alpha, horizon >= h, transient < horizon
     parse_preset(d, base=None) -> Preset       a TOML dict over ``base`` (or its ``base`` key,
                                default "default"); unknown keys, wrong kinds and ranges raise
+    with_values(preset, {path: value}) -> Preset   paths as in check(), entries of vectors
+                               included; validated (a sweep point without a TOML round trip)
     validate(preset) -> preset, to_dict(preset) -> plain dict (TOML and JSON)
     check_keys, check_table, check_names       the shared messages (``fields.py``)
+    number, integer, flag, choice, string, vector, matrix   Field constructors for options that
+                               are not preset fields: integer(">= 1").check("--steps", v) raises
+                               "--steps must be an integer >= 1, got 0"
 """
 from __future__ import annotations
 
@@ -266,6 +271,31 @@ def _share_funnel(p: Preset) -> Preset:
     return p.replace(**kw)
 
 
+def _set_entry(cur, index: tuple, value):
+    if not index:
+        return value
+    entries = list(cur)
+    entries[index[0]] = _set_entry(entries[index[0]], index[1:], value)
+    return tuple(entries)
+
+
+def with_values(preset: Preset, values: dict) -> Preset:
+    """``preset`` with each parameter path set ({"plant.alpha": 0.02, "anfc.k[0]": 30.0,
+    "anfc.lam[1][2]": 900.0, "anc.k": 5.0}), validated (a sweep point, a tuned set)."""
+    tables = {}
+    for path, v in values.items():
+        section, name, index = parse_path(path)
+        table = tables.setdefault(section, {})
+        cur = table.get(name, section_values(preset, section)[name])
+        table[name] = _set_entry(cur, index, check(path, v))
+    kw = {}
+    for section, table in tables.items():
+        extra = {n: table.pop(n) for n in list(table) if n in EXTRA.get(section, {})}
+        kw.update(extra)
+        kw[section] = _replace(getattr(preset, section), table)
+    return validate(_share_funnel(preset.replace(**kw)))
+
+
 def to_dict(preset: Preset) -> dict:
     """The preset as plain Python (floats, ints, lists): what TOML and JSON write."""
     d = {"name": preset.name, "description": preset.description}
@@ -275,5 +305,5 @@ def to_dict(preset: Preset) -> dict:
 
 
 __all__ = ["EXTRA", "Field", "RULES", "SECTIONS", "SPEED_ESTIMATES", "TOP", "check", "check_keys", "check_names",
-           "check_section", "check_table", "cross_check", "field", "parse_path", "parse_preset", "section_values",
-           "to_dict", "validate"]
+           "check_section", "check_table", "choice", "cross_check", "field", "flag", "integer", "matrix", "number",
+           "parse_path", "parse_preset", "section_values", "string", "to_dict", "validate", "vector", "with_values"]
