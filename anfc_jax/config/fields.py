@@ -41,6 +41,11 @@ class Field:
     default: Any = None  # tables without a class behind them ([run.reference])
     broadcast: bool = True  # vector / matrix: a single number sets every entry
 
+    def __post_init__(self):
+        if self.kind not in _CHECK:
+            raise TypeError(f"unknown Field kind {self.kind!r}; one of {list(_CHECK)}")
+        _in_range(self.range, 0.0)  # a malformed range fails when the rule is written, not when used
+
     def check(self, where: str, v):
         """``v`` in its stored form, or ValueError naming ``where``, the value and what is allowed."""
         return _CHECK[self.kind](self, where, v)
