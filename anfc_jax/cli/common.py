@@ -5,7 +5,6 @@ import argparse
 import os
 import sys
 
-from ..config.fields import check_names  # noqa: F401  (re-export until experiments/ imports it from config)
 
 
 class UsageError(ValueError):

@@ -206,7 +206,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     batch.register(sub)
     for ep in _plugins():  # sub-commands of packages built on top (e.g. ``anfc study`` from tuning)
-        ep.load()(sub)
+        try:
+            register = ep.load()
+        except ModuleNotFoundError:  # an installed entry point whose package is not importable here
+            continue
+        register(sub)
     return ap
 
 

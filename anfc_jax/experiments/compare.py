@@ -19,7 +19,7 @@ from .. import __version__
 from ..config import presets
 from . import batch, families, feasibility, plant_draws, stats
 from ..sim import controllers
-from ..sim.params import validate_sim
+from ..config import schema
 
 CONTROLLERS = controllers.names()
 
@@ -91,7 +91,7 @@ def load_presets(sources, label: str, horizon, transient, where: str):
     horizon = float(a.sim.horizon if horizon is None else horizon)
     transient = min(a.sim.transient, horizon / 2) if transient is None else float(transient)
     base = a.sim.replace(horizon=horizon, transient=transient, record=False)
-    validate_sim(base, where)
+    schema.check_section("sim", base, where)
     sims = {ctl: base.replace(gain_form=loaded[ctl].sim.gain_form, recovery=loaded[ctl].sim.recovery)
             for ctl in CONTROLLERS}
     return loaded, sims, horizon

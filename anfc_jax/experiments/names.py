@@ -1,20 +1,10 @@
 """Checks of user-given name lists (reference families, plant draws, controllers)."""
 from __future__ import annotations
 
+from ..config.fields import check_names
 from ..sim import controllers
 
-
-def check_names(what: str, noun: str, names, allowed) -> tuple:
-    """A non-empty tuple of distinct names from ``allowed``, or ValueError saying which is wrong."""
-    names = tuple(names)
-    if not names:
-        raise ValueError(f"{what}: give at least one of {list(allowed)}")
-    for n in names:
-        if n not in allowed:
-            raise ValueError(f"unknown {noun} {n!r}; choose from {list(allowed)}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"{what}: each {noun} at most once, got {list(names)}")
-    return names
+__all__ = ["check_controllers", "check_names"]
 
 
 def check_controllers(what: str, names) -> tuple:

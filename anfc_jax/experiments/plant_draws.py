@@ -18,7 +18,8 @@ from typing import Sequence
 import numpy as np
 
 from .names import check_names
-from ..sim.params import PlantParams, validate_plant
+from ..config import schema
+from ..sim.params import PlantParams
 
 PLANT_KINDS = ("nominal", "perturbed", "deadzone", "disturbance")
 PERTURBED_FIELDS = ("J_m", "J_l", "b_m", "b_l", "k", "alpha", "Fc_m", "Fc_l")
@@ -71,7 +72,7 @@ def generate(indices, kinds: Sequence[str], base: PlantParams, variation_pct: fl
         i = int(i)
         k = kind_of(i, kinds, n_families)
         p = draw(k, np.random.default_rng([int(seed), 1, i]), base, variation_pct, horizon)
-        validate_plant(p, f"plant draw {i} ({k})")
+        schema.check_section("plant", p, f"plant draw {i} ({k})")
         out.append(p)
         names.append(k)
     return out, names

@@ -310,8 +310,7 @@ def apply_one(p, sw: Sweep, values, ctl: str):
 
 def apply(base: dict, sw: Sweep, values) -> dict:
     """{controller: Preset} of one point, validated (ValueError names the point)."""
-    # TODO(schema): validate through anfc_jax/config/schema.py once it lands; Preset.validate
-    # checks the ranges of every section today, sweep's own parser the names and numbers
+    # Preset.validate checks every section through the one schema (config/schema.py)
     out = {}
     for ctl, p in base.items():
         try:

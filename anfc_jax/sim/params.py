@@ -124,20 +124,3 @@ class SimConfig:
 
     def replace(self, **kw) -> "SimConfig":
         return dataclasses.replace(self, **kw)
-
-
-# ----------------------------------------------------------------------------- validation
-# Moved to the one schema, ``anfc_jax.config.schema`` (check_section / validate). These two
-# forwarders stay only until experiments/compare.py and experiments/plant_draws.py call the
-# schema themselves; they import upwards at call time, which the simulator must not do.
-
-def validate_plant(p: PlantParams, where: str = "plant") -> None:
-    from ..config import schema
-
-    schema.check_section("plant", p, where)
-
-
-def validate_sim(c: SimConfig, where: str = "sim") -> None:
-    from ..config import schema
-
-    schema.check_section("sim", c, where)
