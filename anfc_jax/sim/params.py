@@ -81,6 +81,7 @@ class DSCParams(NamedTuple):
     rec_tau: float  # s, funnel recovery relaxation time τ
     esn: ESNParams
     model: ModelParams
+    aw: float = 1.0  # saturation compensation (docs/derivation.md §4b): 1 = on, 0 = off (the print)
 
 
 class PIDParams(NamedTuple):

@@ -17,38 +17,45 @@ class DSCState(NamedTuple):
     X: Any  # (N,) reservoir state, Φ = X
     W: Any  # (2, N) adaptive weights Ŵ1, Ŵ2
     beta: Any  # (4,) funnel widening β_i (widen-and-relax)
+    chi: Any  # (4,) saturation compensation χ_i (units of e_i), 0 while u is not clipped
 
 
 class _Law(NamedTuple):
     u: Any
     e: Any  # (4,)
     alphas: Any  # (4,) CTD inputs (x_d, α1, α2, α3)
-    g2: Any  # adaptation drive of Ŵ1: ξ2(1+|z2|)z2 (ANC: e2)
+    g2: Any  # adaptation drive of Ŵ1: ξ2(1+|z2|)z2 at the compensated error (ANC: ē2)
     g4: Any
     beta: Any  # (4,)
+    c: Any  # (4,) 1/s, small-signal gain of each surface (decay rate of χ_i)
 
 
-def _law(p: DSCParams, ups, Phi, W, beta, meas: Measurement, cfg: SimConfig, funnel_on: bool) -> _Law:
-    """The resolved DSC law of SPEC §4 for one sample."""
+def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig, funnel_on: bool) -> _Law:
+    """The resolved DSC law of SPEC §4 for one sample; the adaptation drives use ē_i = e_i − χ_i (§4b)."""
     x1, x2, x3, x4 = meas.x[0], meas.x[1], meas.x[2], meas.x[3]
     mdl = p.model
     if funnel_on:
         fe = funnel.boundary(meas.t, p.phi0, p.phiinf, p.a)
         decay = jnp.exp(-cfg.h / p.rec_tau)
-    betas = []
+    betas, gains = [], []
 
     def surface(i, e):
         """(v_i, adaptation drive) such that ż_i = ξ_i·w_i (funnel) or ė_i = −k_i e_i (ANC)."""
+        ebar = e - chi[i]
         if not funnel_on:
             betas.append(jnp.zeros_like(e))
-            return -p.k[i] * e, e
+            gains.append(p.k[i] + jnp.zeros_like(e))
+            return -p.k[i] * e, ebar
         F, Fdot = fe.F[i], fe.Fdot[i]
         b = funnel.widen(beta[i], e, F, p.rec_eps, decay) if cfg.recovery else jnp.zeros_like(e)
         betas.append(b)
         z, xi = funnel.transform(e, F + b, p.rec_eps)
-        w = -p.k[i] * xi * z if cfg.gain_form == "paper" else -p.k[i] * z
+        paper = cfg.gain_form == "paper"
+        w = -p.k[i] * xi * z if paper else -p.k[i] * z
         one_z = 1.0 + jnp.abs(z)
-        return (z * Fdot + w) / one_z, xi * one_z * z
+        zb, xib = funnel.transform(ebar, F + b, p.rec_eps)
+        gains.append(((p.k[i] / (F + b) if paper else p.k[i]) - Fdot) / (F + b))
+        return (z * Fdot + w) / one_z, xib * (1.0 + jnp.abs(zb)) * zb
 
     e1 = x1 - meas.xd
     v1, _ = surface(0, e1)
@@ -63,7 +70,25 @@ def _law(p: DSCParams, ups, Phi, W, beta, meas: Measurement, cfg: SimConfig, fun
     v4, g4 = surface(3, e4)
     u = mdl.J_m * (v4 + ups[3] - esn.dot(W[1], Phi)) + mdl.b_m * x4 + mdl.k * (x3 - x1)
     return _Law(u, jnp.stack([e1, e2, e3, e4]), jnp.stack([meas.xd, a1, a2, a3]), g2, g4,
-                jnp.stack(betas))
+                jnp.stack(betas), jnp.stack(gains))
+
+
+def _chi_step(p: DSCParams, chi, c, du, h):
+    """Advance the compensating system of §4b over one sample (exact for piecewise-constant inputs).
+
+    χ̇4 = −c4 χ4 + aw·Δu/J_m, χ̇3 = −c3 χ3 + χ4, χ̇2 = −c2 χ2 + (k/J_l)·χ3, χ̇1 = −c1 χ1 + χ2:
+    the response of the nominal error dynamics to the clipped torque Δu = sat(u) − u, so that
+    ē_i = e_i − χ_i evolves as if u had been applied. Innermost first (each χ_i sees the new χ_i+1).
+    """
+    mdl = p.model
+    q = p.aw * du / mdl.J_m
+    out = [None] * 4
+    for i, scale in ((3, None), (2, 1.0), (1, mdl.k / mdl.J_l), (0, 1.0)):
+        if scale is not None:
+            q = scale * out[i + 1]
+        ech = jnp.exp(-c[i] * h)
+        out[i] = chi[i] * ech - jnp.expm1(-c[i] * h) / c[i] * q
+    return jnp.stack(out)
 
 
 def _dsc_init(funnel_on: bool):
@@ -73,29 +98,32 @@ def _dsc_init(funnel_on: bool):
         X = jnp.zeros((n,), dtype)
         W = jnp.zeros((2, n), dtype)
         ups = jnp.stack([jnp.asarray(meas.xd_dot, dtype), *([jnp.zeros((), dtype)] * 3)])
-        law = _law(p, ups, X, W, jnp.zeros((4,), dtype), meas, cfg, funnel_on)
-        return DSCState(ctd.ctd_init(law.alphas, ups), X, W, jnp.zeros((4,), dtype))
+        zero4 = jnp.zeros((4,), dtype)
+        law = _law(p, ups, X, W, zero4, zero4, meas, cfg, funnel_on)
+        return DSCState(ctd.ctd_init(law.alphas, ups), X, W, zero4, zero4)
     return init
 
 
 def _dsc_step(funnel_on: bool):
     def step(p: DSCParams, s: DSCState, meas: Measurement, cfg: SimConfig):
         Phi = s.X
-        law = _law(p, s.ctd[:, 1], Phi, s.W, s.beta, meas, cfg, funnel_on)
+        law = _law(p, s.ctd[:, 1], Phi, s.W, s.beta, s.chi, meas, cfg, funnel_on)
         new_ctd = ctd.ctd_step(s.ctd, law.alphas, p.lam, p.m, cfg.h, cfg.ctd_substeps)
         new_X = esn.esn_step(s.X, meas.x, cfg.h, p.esn)
         dW = jnp.stack([p.gamma[0] * (law.g2 * Phi - p.sigma[0] * s.W[0]),
                         p.gamma[1] * (law.g4 * Phi - p.sigma[1] * s.W[1])])
         new_W = s.W + cfg.h * dW
         wnorm = jnp.sqrt(jnp.sum(jnp.square(s.W), axis=-1))
-        return DSCState(new_ctd, new_X, new_W, law.beta), law.u, Info(law.e, wnorm)
+        du = jnp.clip(law.u, -meas.u_max, meas.u_max) - law.u
+        new_chi = _chi_step(p, s.chi, law.c, du, cfg.h)
+        return DSCState(new_ctd, new_X, new_W, law.beta, new_chi), law.u, Info(law.e, wnorm)
     return step
 
 
 def dsc_initial_errors(p: DSCParams, meas: Measurement, cfg: SimConfig, funnel_on: bool = True):
     """Error surfaces e_i(0) the law sees at start (CTDs initialised at their inputs)."""
     s = _dsc_init(funnel_on)(p, meas, cfg)
-    return _law(p, s.ctd[:, 1], s.X, s.W, s.beta, meas, cfg, funnel_on).e
+    return _law(p, s.ctd[:, 1], s.X, s.W, s.beta, s.chi, meas, cfg, funnel_on).e
 
 
 ANFC = Controller("anfc", _dsc_init(True), _dsc_step(True))
@@ -110,8 +138,10 @@ ANC = Controller("anc", _dsc_init(False), _dsc_step(False))
 # concatenate), so the CPU backend vectorises every operation over the batch.
 
 def split_state(cs: DSCState) -> DSCState:
-    return cs._replace(ctd=(cs.ctd[..., 0], cs.ctd[..., 1]), W=(cs.W[0], cs.W[1]), beta=unstack(cs.beta))
+    return cs._replace(ctd=(cs.ctd[..., 0], cs.ctd[..., 1]), W=(cs.W[0], cs.W[1]), beta=unstack(cs.beta),
+                       chi=unstack(cs.chi))
 
 
 def join_state(cs: DSCState) -> DSCState:
-    return cs._replace(ctd=jnp.stack(cs.ctd, axis=-1), W=jnp.stack(cs.W), beta=jnp.stack(cs.beta, axis=-1))
+    return cs._replace(ctd=jnp.stack(cs.ctd, axis=-1), W=jnp.stack(cs.W), beta=jnp.stack(cs.beta, axis=-1),
+                       chi=jnp.stack(cs.chi, axis=-1))
