@@ -1,13 +1,46 @@
-"""The built-in presets: ``paper`` (the printed values) and ``default`` (a working set)."""
+"""The built-in presets: ``paper`` (the printed values) and ``default`` (a working set with matched
+baselines: ANC = ANFC without the funnel, PID with rigid-body feed-forward)."""
 from __future__ import annotations
 
-from ..sim.params import ModelParams, PIDParams, PlantParams, SimConfig
+import dataclasses
+
+from ..sim.params import GAIN_FORMS, ModelParams, PIDParams, PlantParams, SimConfig
 from .presets import DSCSpec, ESNSpec, Preset
 
 _PAPER_LAM = ((1.5, 12.0, 15.0, 8.0),) * 4
 _PHI_INF = (0.028, 2.0, 0.2, 20.0)
 _OMEGA = (20.0, 60.0, 150.0, 400.0)
 _WORK_LAM = ((15.0, 120.0, 1500.0, 800.0),) * 4
+
+
+def matched_anc(anfc: DSCSpec, gain_form: str) -> DSCSpec:
+    """ANC with ANFC's small-signal behaviour at t → ∞ (docs/derivation.md §4c).
+
+    Near e_i = 0 and with F_i → φ∞_i, ANFC's surface law is v_i = −(k_i/φ∞_i)·e_i ("derived",
+    exact inside a constant funnel) or −(k_i/φ∞_i²)·e_i ("paper"), so ANC gets k_i/φ∞_i or
+    k_i/φ∞_i². ANFC's adaptation drive ξ(1+|z|)z ≈ e/F², so Ŵ̇_j = (Γ_j/φ∞²)·[e·Φ − σ_j·φ∞²·Ŵ_j]
+    with φ∞ of surface 2j: ANC gets Γ_j/φ∞² and σ_j·φ∞² (same drive and same leak rate Γσ).
+    CTDs, m and the funnel fields (unused by ANC) are ANFC's.
+    """
+    if gain_form not in GAIN_FORMS:
+        raise ValueError(f"sim.gain_form must be one of {GAIN_FORMS}, got {gain_form!r}")
+    power = 2 if gain_form == "paper" else 1
+    phi = anfc.phiinf
+    k = tuple(float(ki) / float(p) ** power for ki, p in zip(anfc.k, phi))
+    f2 = (float(phi[1]) ** 2, float(phi[3]) ** 2)
+    gamma = tuple(float(g) / f for g, f in zip(anfc.gamma, f2))
+    sigma = tuple(float(s) * f for s, f in zip(anfc.sigma, f2))
+    return dataclasses.replace(anfc, k=k, gamma=gamma, sigma=sigma)
+
+
+def rigid_feedforward(pid: PIDParams, model: ModelParams) -> PIDParams:
+    """PID with the rigid-body feed-forward kv = b_m + b_l, ka = J_m + J_l of the nominal model.
+
+    Below the anti-resonance the two-inertia plant moves as one body, (J_m + J_l)·ẍ + (b_m + b_l)·ẋ
+    = u − friction, so this feed-forward makes the reference motion and leaves the PID only the
+    friction, backlash and model error; the DSC laws get the same model (docs/derivation.md §4c).
+    """
+    return pid._replace(kv=float(model.b_m + model.b_l), ka=float(model.J_m + model.J_l))
 
 
 def _paper() -> Preset:
@@ -31,17 +64,19 @@ def _default() -> Preset:
     # (max|e1| ≈ 0.095 rad at t ≈ 0.1 s, torque saturated). Constant inner funnels remove that
     # (≈ 0.024 rad, no saturation) and leave the steady state unchanged (docs/derivation.md §8).
     phi0 = (0.12, 0.0, 0.0, 0.0)
+    anfc = DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM, phi0=phi0,
+                   phiinf=_PHI_INF)
+    model = ModelParams()
     return Preset(
         name="default",
         description="A working set (SPEC §7, constant inner funnels): derived gain form, fast CTDs",
         sim=SimConfig(gain_form="derived"),
         plant=PlantParams(),
-        anfc=DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM,
-                     phi0=phi0, phiinf=_PHI_INF),
-        anc=DSCSpec(k=_OMEGA, lam=_WORK_LAM, phi0=phi0, phiinf=_PHI_INF),
-        pid=PIDParams(100.0, 2.0, 10.0),
+        anfc=anfc,
+        anc=matched_anc(anfc, "derived"),  # "the same design without the funnel" (derivation §4c)
+        pid=rigid_feedforward(PIDParams(100.0, 2.0, 10.0), model),
         esn=ESNSpec(),
-        model=ModelParams(),
+        model=model,
     )
 
 

@@ -85,11 +85,18 @@ class DSCParams(NamedTuple):
 
 
 class PIDParams(NamedTuple):
-    """u = kp·e + ki·∫e + kd·ė, e = x_d − x1, with clamping anti-windup."""
+    """u = kp·e + ki·∫e + kd·ė_f + kv·ẋ_d + ka·ẍ_d, e = x_d − x1, with clamping anti-windup.
+
+    ė_f is ė filtered with time constant tau_d (0 = unfiltered); kv, ka feed the reference
+    speed and acceleration forward. kv = ka = tau_d = 0 is the paper's PID.
+    """
 
     kp: float = 100.0  # N·m/rad
     ki: float = 2.0  # N·m/(rad·s)
     kd: float = 10.0  # N·m·s/rad
+    kv: float = 0.0  # N·m·s/rad, velocity feed-forward (rigid body: b_m + b_l)
+    ka: float = 0.0  # N·m·s²/rad, acceleration feed-forward (rigid body: J_m + J_l)
+    tau_d: float = 0.0  # s, derivative filter time constant (0 = off)
 
 
 class FunnelParams(NamedTuple):
