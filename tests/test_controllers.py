@@ -78,9 +78,9 @@ def test_matched_anc_agrees_with_anfc_to_first_order(small_error_runs):
     scale = np.max(np.abs(ea))
     assert 5e-4 < scale < 0.1 * 0.028  # a small-error run: |e1| ≤ 10 % of φ∞1
     rel = {n: np.max(np.abs(eb - ea)) / scale for n, eb in runs.items()}
-    # first order: the difference is second order in e/F (measured 0.4 %)
+    # first order: the difference is second order in e/F (measured 0.38 %)
     assert rel["matched"] < 0.01, rel
-    # the same criterion fails for a wrong matching (measured 447 %, 4 %, 14 %)
+    # the same criterion fails for a wrong matching (measured 447 %, 3.9 %, 14 %)
     for wrong in ("k = ω (old default)", "equal Γ, σ", "k · 1.1"):
         assert rel[wrong] > 0.02, (wrong, rel)
 
