@@ -181,7 +181,7 @@ def test_compensation_keeps_weights_bounded_on_an_infeasible_reference():
     w_on = np.max(np.asarray(on.record.wnorm), axis=0)
     w_off = np.max(np.asarray(off.record.wnorm), axis=0)
     assert float(np.mean(np.abs(np.asarray(on.record.u_cmd)) > d.plant.u_max)) > 0.3  # mostly clipped
-    # with compensation: ‖Ŵ1‖ < 100, ‖Ŵ2‖ < 10 (measured 26 and 0.13 over 10 s) and no divergence
+    # with compensation: ‖Ŵ1‖ < 100, ‖Ŵ2‖ < 10 (measured 27 and 0.15 over 10 s) and no divergence
     assert not bool(on.diverged) and w_on[0] < 100.0 and w_on[1] < 10.0, w_on
     assert float(on.metrics["max_abs_e1_after"]) < 0.5
     # without: Ŵ1 winds up past 1000 (measured 1496) and the load is lost

@@ -74,7 +74,7 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
 
 
 def _chi_step(p: DSCParams, chi, c, du, h):
-    """Advance the compensating system of §4b over one sample (exact for piecewise-constant inputs).
+    """Advance the compensating system of §4b over one sample (implicit Euler: stable for any c·h).
 
     χ̇4 = −c4 χ4 + aw·Δu/J_m, χ̇3 = −c3 χ3 + χ4, χ̇2 = −c2 χ2 + (k/J_l)·χ3, χ̇1 = −c1 χ1 + χ2:
     the response of the nominal error dynamics to the clipped torque Δu = sat(u) − u, so that
@@ -86,8 +86,7 @@ def _chi_step(p: DSCParams, chi, c, du, h):
     for i, scale in ((3, None), (2, 1.0), (1, mdl.k / mdl.J_l), (0, 1.0)):
         if scale is not None:
             q = scale * out[i + 1]
-        ech = jnp.exp(-c[i] * h)
-        out[i] = chi[i] * ech - jnp.expm1(-c[i] * h) / c[i] * q
+        out[i] = (chi[i] + h * q) / (1.0 + h * c[i])
     return jnp.stack(out)
 
 
