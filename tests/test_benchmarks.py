@@ -21,7 +21,7 @@ def test_numpy_reference_agrees_with_jax(controller):
     refs = references.stack([references.paper_case("case1", p.ramp), references.paper_case("case2", p.ramp),
                              references.make_ref([2.0, 1.0], [1.5, 0.7], [0.3, 1.0], chirp=(0.5, 0.2, 2.0, 3.0),
                                                  moves=[(0.05, 0.2, 0.4)], offset=0.1, ramp=0.25)])
-    params = p.params(controller)
+    params = p.params(controller)._replace(aw=0.0)  # numpy_ref has no saturation compensation (§4b)
     r = batch_rollout(controller, sim, params, p.plant, refs, p.spec, axes=(None, None, 0, None))
     o = nr.simulate(nr.to_numpy(params), nr.to_numpy(p.plant), nr.to_numpy(refs), nr.to_numpy(p.spec), sim.n_steps,
                     h=sim.h, substeps=sim.substeps, funnel_on=controller == "anfc", gain_form=sim.gain_form,

@@ -28,8 +28,8 @@ def test_reproduce_writes_figures_and_table(tmp_path, capsys):
         assert len(case["anfc"]["violation_fraction_per_surface"]) == 4
         assert case["anfc"]["violation_fraction"] == 0.0 and not case["anfc"]["diverged"]
         assert case["anfc"]["max_abs_e1_after_2s"] < 0.01
-        assert case["pid"]["violation_fraction"] > 0.3  # PID leaves the 0.028 rad funnel
-        assert case["pid"]["max_abs_e1_after_2s"] > 5 * case["anfc"]["max_abs_e1_after_2s"]
+        # the default PID has rigid-body feed-forward (derivation §4c): it tracks inside F1 too
+        assert case["pid"]["violation_fraction"] == 0.0 and case["pid"]["max_abs_e1_after_2s"] < 0.01
     assert "| case1 | ANFC |" in (out / "metrics.md").read_text()
     # the preset written next to the results reloads to the same preset (horizon included)
     again = presets.load(str(out / "preset.toml"))

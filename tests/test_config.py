@@ -55,7 +55,7 @@ from anfc_jax.sim.params import PIDParams
     ({"plant": {"Jl": 0.2}}, "unknown key plant.Jl in preset; allowed keys of [plant]: "
                              + str(sorted(schema.SECTIONS["plant"]))),
     ({"anc": {"phiinf": 1.0}}, "unknown key anc.phiinf in preset; allowed keys of [anc]: "
-                               "['gamma', 'k', 'lam', 'm', 'sigma']"),
+                               "['aw', 'gamma', 'k', 'lam', 'm', 'sigma']"),
     ({"plant": 3.0}, "[plant] must be a table, got 3.0"),
     ({"base": "nosuch"}, "base: unknown preset 'nosuch'"),
 ])

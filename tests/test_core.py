@@ -198,9 +198,13 @@ def test_default_anfc_stays_in_all_funnels(default, case):
     assert float(m["iae_e1_after"]) == pytest.approx(1e-3 * float(np.sum(np.abs(e[2000:, 0]))), rel=1e-10)
     assert float(m["peak_abs_u"]) == pytest.approx(float(np.max(np.abs(np.asarray(res.record.u)))), rel=1e-12)
     assert np.max(np.abs(np.asarray(res.record.u))) <= default.plant.u_max
-    # PID on the same case leaves the funnel most of the time (SPEC §7: about 80 %)
-    pid = rollout("pid", default.pid, default.plant, ref, default.spec, default.sim, jit=True)
+    # the printed PID (no feed-forward) leaves the funnel most of the time (SPEC §7: about 80 %);
+    # the default PID's rigid-body feed-forward removes the phase lag and keeps it inside
+    printed = default.pid._replace(kv=0.0, ka=0.0)
+    pid = rollout("pid", printed, default.plant, ref, default.spec, default.sim, jit=True)
     assert float(pid.metrics["violation_fraction"]) > 0.5
+    ff = rollout("pid", default.pid, default.plant, ref, default.spec, default.sim, jit=True)
+    assert float(ff.metrics["violation_fraction"]) == 0.0 and float(ff.metrics["max_abs_e1_after"]) < 0.01
 
 
 def test_adaptation_reduces_error_with_larger_backlash(default):

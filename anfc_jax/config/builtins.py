@@ -49,8 +49,9 @@ def _paper() -> Preset:
         description="The paper's printed values (Section IV.B); diverges on a faithful 1 kHz simulation",
         sim=SimConfig(gain_form="paper"),
         plant=PlantParams(),
-        anfc=DSCSpec(k=(2.0, 4.0, 8.0, 3.0), lam=_PAPER_LAM),
-        anc=DSCSpec(k=(2.0, 4.0, 8.0, 3.0), lam=_PAPER_LAM),
+        # the print has no saturation handling (aw = 0)
+        anfc=DSCSpec(k=(2.0, 4.0, 8.0, 3.0), lam=_PAPER_LAM, aw=0.0),
+        anc=DSCSpec(k=(2.0, 4.0, 8.0, 3.0), lam=_PAPER_LAM, aw=0.0),
         pid=PIDParams(100.0, 2.0, 10.0),
         esn=ESNSpec(),
         model=ModelParams(),

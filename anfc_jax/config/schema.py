@@ -98,6 +98,7 @@ RULES: dict = {
         "sigma": vector(2, ">= 0"),
         "rec_eps": number("in (0, 1)", funnel=True),
         "rec_tau": number("> 0", "s", funnel=True),
+        "aw": number("in [0, 1]", note="saturation compensation: 1 = on, 0 = off (the print)"),
     },
     SensorSpec: {
         "encoder_counts_load": integer(">= 0", "counts/rev", note="0 = exact"),

@@ -42,6 +42,7 @@ class DSCSpec:
     sigma: tuple = (0.01, 0.01)  # σ-modification σ1, σ2
     rec_eps: float = 0.1  # funnel recovery margin ε
     rec_tau: float = 0.2  # s, funnel recovery relaxation time τ
+    aw: float = 1.0  # saturation compensation (docs/derivation.md §4b): 1 = on, 0 = off (the print)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -61,7 +61,7 @@ def dsc_params(preset, which: str) -> DSCParams:
         k=np.array(s.k, float), lam=np.array(s.lam, float), m=np.array(s.m, float),
         phi0=np.array(f.phi0, float), phiinf=np.array(f.phiinf, float), a=np.array(f.a, float),
         gamma=np.array(s.gamma, float), sigma=np.array(s.sigma, float),
-        rec_eps=float(f.rec_eps), rec_tau=float(f.rec_tau),
+        rec_eps=float(f.rec_eps), rec_tau=float(f.rec_tau), aw=float(s.aw),
         esn=make_esn(e.n, e.seed, e.rho, e.input_gain, e.input_scale, e.C, e.leak), model=preset.model)
 
 
