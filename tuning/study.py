@@ -1,0 +1,203 @@
+"""``anfc study``: tune every registered controller with the same budget on the same training
+set, score all tuned controllers on one held-out set, report paired differences.
+
+Pipeline (see docs/study.md): validate everything before writing → ``DIR/study_config.json``
+(the resolved configuration; a resumed study must match it) → per controller, in registry
+order, ``study_tune.tune_controller`` (start point, measured costs, Adam and CMA-ES on half
+the budget each, the better one kept) → ``study_eval.run`` (held-out chunks) →
+``study_report.write_all`` (study.json, summary.md, figures). Every stage is checkpointed;
+a fresh study refuses a folder that holds results.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from typing import Callable, Optional
+
+from anfc_jax import io
+from anfc_jax.config import presets
+from anfc_jax.experiments import families, plant_draws
+from anfc_jax.sim import controllers
+
+from . import study_budget, study_eval, study_report, study_tune
+
+CONFIG = "study_config.json"
+# training set: one case per (family, plant kind) pair with 5 families × 4 kinds
+DEFAULT_BATCH = len(families.FAMILIES) * len(plant_draws.PLANT_KINDS)
+DEFAULT_ROLLOUTS = 60_000  # per controller; sized so a full study fits 45 min on 2 cores (docs/study.md)
+QUICK_ROLLOUTS = 300
+QUICK = {"train_batch": 5, "train_horizon": 0.5, "heldout_horizon": 2.0, "transient": 0.5, "popsize": 4,
+         "repeats": 1, "checkpoint_every": 2}
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    n: int = 4096
+    budget_unit: str = "rollouts"
+    budget: Optional[float] = None  # None: DEFAULT_ROLLOUTS (QUICK_ROLLOUTS with --quick) rollouts
+    preset: str = "default"
+    seed: int = 0
+    train_batch: int = DEFAULT_BATCH
+    train_horizon: float = 4.0  # s
+    heldout_horizon: Optional[float] = None  # s; None = the preset's
+    transient: Optional[float] = None  # s; None = the preset's, capped at horizon/2
+    variation_pct: float = 20.0
+    lr: float = 0.03
+    popsize: int = 16
+    sigma: float = 0.5
+    repeats: int = 3
+    checkpoint_every: int = 10
+    grad_cost_ratio: tuple = ()  # ((controller, ρ), ...): charge these ratios instead of measuring
+    quick: bool = False
+    dtype: str = "float64"
+
+    def resolved(self) -> "StudyConfig":
+        """--quick replaces the sizes by tiny ones (n and a budget given stay); the default budget."""
+        c = dataclasses.replace(self, **QUICK) if self.quick else self
+        if c.budget is None:
+            c = dataclasses.replace(c, budget_unit="rollouts", budget=QUICK_ROLLOUTS if c.quick else DEFAULT_ROLLOUTS)
+        return c
+
+
+def _int(name, v, lo=1):
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ValueError(f"--{name} must be an integer >= {lo}, got {v!r}")
+
+
+def _pos(name, v):
+    if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+        raise ValueError(f"--{name} must be a finite number > 0, got {v!r}")
+
+
+def validate(c: StudyConfig):
+    """(config, preset, budget, held-out spec); ValueError naming the field before anything is written."""
+    _int("n", c.n)
+    _int("seed", c.seed, 0)
+    for name in ("train_batch", "popsize", "repeats", "checkpoint_every"):
+        _int(name.replace("_", "-"), getattr(c, name))
+    if c.popsize < 2:
+        raise ValueError(f"--popsize must be >= 2 (CMA-ES), got {c.popsize}")
+    for name in ("train_horizon", "lr", "sigma"):
+        _pos(name.replace("_", "-"), getattr(c, name))
+    if c.heldout_horizon is not None:
+        _pos("heldout-horizon", c.heldout_horizon)
+    for ctl, rho in c.grad_cost_ratio:
+        controllers.check(ctl, "--grad-cost-ratio: controller")
+        _pos(f"grad-cost-ratio {ctl}", rho)
+    plant_draws.check_variation(c.variation_pct)
+    budget = study_budget.Budget(c.budget_unit, c.budget).validate()
+    if budget.unit == "rollouts":  # a lower bound before anything is measured: ρ >= 1, two starts
+        need = 2 * c.train_batch + 2 * max(c.train_batch, c.popsize * c.train_batch)
+        if budget.amount < need:
+            raise ValueError(f"--budget-rollouts {budget.amount:g} is too small for a training batch of "
+                             f"{c.train_batch} and a CMA-ES population of {c.popsize}: give at least {need}")
+    pre = presets.load(c.preset).validate()
+    horizon = float(pre.sim.horizon if c.heldout_horizon is None else c.heldout_horizon)
+    transient = min(pre.sim.transient, horizon / 2) if c.transient is None else float(c.transient)
+    if not 0 <= transient < horizon:
+        raise ValueError(f"transient must be in [0, held-out horizon {horizon:g}) s, got {transient!r}")
+    for what, h in (("train-horizon", c.train_horizon), ("heldout-horizon", horizon)):
+        if pre.sim.replace(horizon=float(h)).n_steps < 1:
+            raise ValueError(f"--{what} must be at least one sample h = {pre.sim.h:g} s, got {h!r}")
+    ho = study_eval.HeldOut(n=c.n, seed=c.seed + study_eval.HELDOUT_OFFSET, horizon=horizon, transient=transient,
+                            ramp=float(pre.ramp), variation_pct=float(c.variation_pct))
+    return pre, budget, ho
+
+
+def training_set(pre, c: StudyConfig):
+    """(stacked plants, stacked refs, spec funnel) of the training cases (seed = c.seed)."""
+    import numpy as np
+
+    idx = np.arange(c.train_batch)
+    fams = families.FAMILIES
+    refs, _ = families.generate(idx, fams, c.seed, float(c.train_horizon), float(pre.ramp))
+    plants, _ = plant_draws.generate(idx, plant_draws.PLANT_KINDS, pre.plant, float(c.variation_pct), c.seed,
+                                     float(c.train_horizon), n_families=len(fams))
+    return plant_draws.stack(plants), refs, pre.spec
+
+
+def config_record(c: StudyConfig, pre, ho) -> dict:
+    return {"kind": "anfc-study", "config": dataclasses.asdict(c), "preset": presets.to_dict(pre),
+            "heldout": dataclasses.asdict(ho), "controllers": list(controllers.names())}
+
+
+def _check_dir(out: str, record: dict, resume: bool) -> None:
+    """A fresh study needs an empty (or new) folder; a resumed one the same configuration."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out!r} exists and is not a directory")
+    path = os.path.join(out, CONFIG)
+    has = os.path.isdir(out) and bool(os.listdir(out))
+    if not resume:
+        if has:
+            raise ValueError(f"--out {out!r} already holds results; pass --resume to continue them or "
+                             f"choose another folder")
+        return
+    if not os.path.exists(path):
+        raise ValueError(f"--resume: {out!r} holds no study ({CONFIG} not found)")
+    with open(path) as fh:
+        old = json.load(fh)
+    new = json.loads(json.dumps(record, default=float))
+    if old != new:
+        diff = sorted(k for k in set(old["config"]) | set(new["config"])
+                      if old["config"].get(k) != new["config"].get(k)) or ["preset"]
+        raise ValueError(f"--resume: {out!r} holds a study of a different configuration ({diff[0]} differs); "
+                         f"use a new --out")
+
+
+def _remove_fresh(out: str, created: bool) -> None:
+    """Remove what a fresh study wrote into ``out`` (the folder too if this study created it)."""
+    import shutil
+
+    shutil.rmtree(os.path.join(out, "tune"), ignore_errors=True)
+    if os.path.exists(os.path.join(out, CONFIG)):
+        os.remove(os.path.join(out, CONFIG))
+    if created and not os.listdir(out):
+        os.rmdir(out)
+
+
+def run(c: StudyConfig, out: str, resume: bool = False, chunk: Optional[int] = None, progress: bool = True,
+        figures: bool = True, log: Callable = print, hook: Callable = lambda stage: None) -> dict:
+    """Run (or resume) a study into ``out``; return the study.json dict.
+
+    ``hook(stage)`` is called after each checkpoint is written (stage names such as
+    "anc:adam:20"); tests use it to interrupt a study at a known point.
+    """
+    c = c.resolved()
+    pre, budget, ho = validate(c)
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"--chunk must be an integer > 0, got {chunk!r}")
+    record = config_record(c, pre, ho)
+    _check_dir(out, record, resume)
+    fresh = not os.path.exists(os.path.join(out, CONFIG))
+    created = not os.path.exists(out)
+    os.makedirs(out, exist_ok=True)
+    if fresh:
+        io.write_json(os.path.join(out, CONFIG), record)
+    train = training_set(pre, c)
+    ts = study_tune.TuneSettings(budget=budget, lr=c.lr, popsize=c.popsize, sigma=c.sigma, seed=c.seed,
+                                 repeats=c.repeats, checkpoint_every=c.checkpoint_every,
+                                 grad_cost_ratio=dict(c.grad_cost_ratio))
+    ctls = controllers.names()
+    try:  # every controller's start and measured costs first: a budget too small stops here
+        for ctl in ctls:
+            study_tune.prepare_controller(ctl, pre, train, c.train_horizon, ts, out, hook=hook, log=log)
+    except ValueError:
+        if fresh:  # leave nothing behind for a study that never started
+            _remove_fresh(out, created)
+        raise
+    results = {}
+    for ctl in ctls:
+        log(f"tuning {ctl} ({budget.amount:g} {budget.unit})")
+        results[ctl] = study_tune.tune_controller(ctl, pre, train, c.train_horizon, ts, out, hook=hook,
+                                                  progress=progress, log=log)
+    tuned = {ctl: presets.load(os.path.join(out, f"tuned_{ctl}.toml")) for ctl in ctls}
+    if float(tuned["anfc"].spec.phiinf[0]) != float(pre.spec.phiinf[0]):
+        raise AssertionError("the tuned ANFC preset changed F1, the tracking specification")
+    log(f"held-out: N = {ho.n}, {ho.horizon:g} s")
+    rows = study_eval.run(pre, tuned, ho, out, c.dtype, chunk, resume, progress, log)
+    info = {"preset": pre.name, "n": c.n, "seed": c.seed, "heldout_seed": ho.seed, "train_batch": c.train_batch,
+            "train_horizon": c.train_horizon, "heldout_horizon": ho.horizon, "transient": ho.transient,
+            "dtype": c.dtype, "unit": budget.unit, "budget": budget.amount, "quick": c.quick}
+    return study_report.write_all(out, info, ctls, results, rows, tuned["anfc"].spec, ho.transient, figures)

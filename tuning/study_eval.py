@@ -1,0 +1,136 @@
+"""Held-out stage of ``anfc study``: every tuned controller on one set of N new cases, run by
+the batch engine (chunked, sharded, resumable), then held-out statistics and paired tables.
+
+Case i of the held-out set is reference ``families.generate`` case i and plant draw
+``plant_draws.generate`` case i of the held-out seed (the training seed + HELDOUT_OFFSET), so
+no training case reappears. The chunks live in ``DIR/heldout/`` (``config.json``, ``parts/``,
+``runs.csv``), exactly as ``anfc compare`` stores them; ``--resume`` recomputes only the chunks
+that are missing.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Sequence
+
+import numpy as np
+
+from anfc_jax import __version__
+from anfc_jax.config import presets
+from anfc_jax.experiments import batch, families, plant_draws
+
+HELDOUT_OFFSET = 1_000_003
+HELDOUT_KEYS = ("violation_rate_runs", "violation_share_samples", "max_abs_e1_p50", "max_abs_e1_p95",
+                "rms_e1_mean", "tv_u_mean", "diverged")
+META_COLUMNS = ("case", "family", "plant_kind")
+
+
+@dataclasses.dataclass(frozen=True)
+class HeldOut:
+    n: int
+    seed: int  # the held-out seed (never the training seed)
+    horizon: float  # s
+    transient: float  # s
+    ramp: float  # s
+    variation_pct: float
+    families: tuple = families.FAMILIES
+    plants: tuple = plant_draws.PLANT_KINDS
+
+
+def loop_config(preset, sim):
+    """The SimConfig of every closed loop the study runs, training and held-out alike.
+
+    SENSOR — the single place where the preset's sensor enters the study: once the sensor
+    layer lands (a ``[sensor]`` table, ``preset.sensor``), return ``sim`` with the preset's
+    sensor here (or, if the sensor travels as a pytree argument, attach it here and pass it
+    on in ``study_tune.objective`` and ``make_study``). Today the loop is ideal.
+    """
+    return sim
+
+
+def sim_configs(base, tuned: dict, ho: HeldOut) -> dict:
+    """SimConfig per controller: the base preset's sample time, substeps and divergence rule for
+    all; each keeps its tuned gain form and recovery switch (as ``anfc compare`` does)."""
+    sim = loop_config(base, base.sim.replace(horizon=float(ho.horizon), transient=float(ho.transient),
+                                             record=False))
+    return {ctl: sim.replace(gain_form=p.sim.gain_form, recovery=p.sim.recovery) for ctl, p in tuned.items()}
+
+
+def cases(base, ho: HeldOut, idx):
+    """(stacked refs, stacked plants, meta rows) of held-out case indices idx."""
+    refs, fams = families.generate(idx, ho.families, ho.seed, ho.horizon, ho.ramp)
+    plants, kinds = plant_draws.generate(idx, ho.plants, base.plant, ho.variation_pct, ho.seed, ho.horizon,
+                                         n_families=len(ho.families))
+    meta = [{"case": int(i), "family": f, "plant_kind": k} for i, f, k in zip(idx, fams, kinds)]
+    return refs, plant_draws.stack(plants), meta
+
+
+def make_study(base, tuned: dict, ho: HeldOut) -> batch.Study:
+    """The batch-engine study of the tuned presets (violations against the study's F1)."""
+    sims = sim_configs(base, tuned, ho)
+    memo = {}
+
+    def cached(idx):
+        key = (int(idx[0]), len(idx))
+        if key not in memo:
+            memo.clear()
+            memo[key] = cases(base, ho, idx)
+        return memo[key]
+
+    def inputs(ctl, idx):
+        refs, plants, _ = cached(idx)
+        return batch.tile(tuned[ctl].params(ctl), len(idx)), plants, refs
+
+    spec = tuned["anfc"].spec if "anfc" in tuned else base.spec  # F1 of the base; ANFC's own F2..F4
+    return batch.Study(n_cases=ho.n, controllers=tuple(tuned), cfgs=sims, spec=spec, inputs=inputs,
+                       meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS)
+
+
+def config_dict(base, tuned: dict, ho: HeldOut, dtype: str) -> dict:
+    """Everything the held-out rows depend on (the resume fingerprint of DIR/heldout)."""
+    sims = sim_configs(base, tuned, ho)
+    return {"version": __version__, "heldout": dataclasses.asdict(ho), "dtype": dtype,
+            "sims": {k: dataclasses.asdict(v) for k, v in sims.items()},
+            "presets": {k: presets.to_dict(p) for k, p in tuned.items()}}
+
+
+def run(base, tuned: dict, ho: HeldOut, out: str, dtype: str, chunk, resume: bool, progress: bool, log):
+    """Run (or continue) the held-out chunks; return the rows of DIR/heldout/runs.csv."""
+    d = os.path.join(out, "heldout")
+    ch = batch.prepare(d, "study-heldout", config_dict(base, tuned, ho, dtype), chunk, ho.n, resume)
+    return batch.run_study(make_study(base, tuned, ho), d, ch, progress=progress, log=log)
+
+
+# ------------------------------------------------------------------------------ statistics
+
+def _col(rows, key) -> np.ndarray:
+    return np.array([np.nan if r.get(key) in (None, "") else float(r[key]) for r in rows])
+
+
+def heldout_summary(rows: Sequence[dict], controller: str) -> dict:
+    """The held-out statistics of one controller (``HELDOUT_KEYS``).
+
+    violation_rate_runs: share of runs with any sample |e1| ≥ F1 or diverged; violation_share_
+    samples: mean share of samples outside F1 (a diverged run counts every sample from its
+    divergence on); max|e1| percentiles (whole run), mean RMS e1 and mean TV(u) over the
+    non-diverged runs (None if none is left); diverged: the count.
+    """
+    rs = [r for r in rows if r["controller"] == controller]
+    div = _col(rs, "diverged") > 0
+    vf = _col(rs, "violation_fraction")
+    live = ~div
+
+    def over_live(key, reduce):
+        v = _col(rs, key)[live]
+        v = v[np.isfinite(v)]
+        return float(reduce(v)) if v.size else None
+
+    return {
+        "violation_rate_runs": float(np.mean((vf > 0) | div)) if rs else None,
+        "violation_share_samples": float(np.mean(vf)) if rs else None,
+        "max_abs_e1_p50": over_live("max_abs_e1", lambda v: np.percentile(v, 50)),
+        "max_abs_e1_p95": over_live("max_abs_e1", lambda v: np.percentile(v, 95)),
+        "rms_e1_mean": over_live("rms_e1", np.mean),
+        "tv_u_mean": over_live("tv_u", np.mean),
+        "diverged": int(np.sum(div)),
+    }
