@@ -193,11 +193,12 @@ def run(c: StudyConfig, out: str, resume: bool = False, chunk: Optional[int] = N
         results[ctl] = study_tune.tune_controller(ctl, pre, train, c.train_horizon, ts, out, hook=hook,
                                                   progress=progress, log=log)
     tuned = {ctl: presets.load(os.path.join(out, f"tuned_{ctl}.toml")) for ctl in ctls}
-    if float(tuned["anfc"].spec.phiinf[0]) != float(pre.spec.phiinf[0]):
-        raise AssertionError("the tuned ANFC preset changed F1, the tracking specification")
+    for ctl, tp in tuned.items():  # F1 is the specification: tuning must never move it
+        if any(float(getattr(tp.spec, f)[0]) != float(getattr(pre.spec, f)[0]) for f in ("phi0", "phiinf", "a")):
+            raise AssertionError(f"the tuned {ctl} preset changed F1, the tracking specification")
     log(f"held-out: N = {ho.n}, {ho.horizon:g} s")
     rows = study_eval.run(pre, tuned, ho, out, c.dtype, chunk, resume, progress, log)
     info = {"preset": pre.name, "n": c.n, "seed": c.seed, "heldout_seed": ho.seed, "train_batch": c.train_batch,
             "train_horizon": c.train_horizon, "heldout_horizon": ho.horizon, "transient": ho.transient,
             "dtype": c.dtype, "unit": budget.unit, "budget": budget.amount, "quick": c.quick}
-    return study_report.write_all(out, info, ctls, results, rows, tuned["anfc"].spec, ho.transient, figures)
+    return study_report.write_all(out, info, ctls, results, rows, pre.spec, ho.transient, figures)

@@ -18,6 +18,7 @@ import numpy as np
 from anfc_jax import __version__
 from anfc_jax.config import presets
 from anfc_jax.experiments import batch, families, plant_draws
+from anfc_jax.sim import controllers
 
 HELDOUT_OFFSET = 1_000_003
 HELDOUT_KEYS = ("violation_rate_runs", "violation_share_samples", "max_abs_e1_p50", "max_abs_e1_p95",
@@ -81,7 +82,8 @@ def make_study(base, tuned: dict, ho: HeldOut) -> batch.Study:
         refs, plants, _ = cached(idx)
         return batch.tile(tuned[ctl].params(ctl), len(idx)), plants, refs
 
-    spec = tuned["anfc"].spec if "anfc" in tuned else base.spec  # F1 of the base; ANFC's own F2..F4
+    own = [c for c in tuned if controllers.get(c).own_funnel]
+    spec = tuned[own[0]].spec if own else base.spec  # F1 of the base (untouched); ANFC's tuned F2..F4
     return batch.Study(n_cases=ho.n, controllers=tuple(tuned), cfgs=sims, spec=spec, inputs=inputs,
                        meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS)
 
