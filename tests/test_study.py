@@ -134,6 +134,52 @@ def test_measure_ratio_with_a_fake_clock(monkeypatch):
     assert m["t_pop_s"] == pytest.approx(0.04)
 
 
+def test_seconds_budget_stops_adam_and_cmaes_at_their_half(monkeypatch, tmp_path):
+    """Seconds mode with a fake clock: an Adam step takes 0.125 s and a CMA-ES generation 0.25 s;
+    with 1 s per half, Adam stops after 8 steps and CMA-ES after 4 generations, each keeping its
+    best measured point, although the plan allowed 100 of each."""
+    import jax.numpy as jnp
+
+    from tuning import optimize, study_tune
+
+    clock = {"t": 0.0}
+
+    class FakeTime:
+        @staticmethod
+        def perf_counter():
+            return clock["t"]
+
+    monkeypatch.setattr(optimize, "time", FakeTime)
+    monkeypatch.setattr(study_budget, "time", FakeTime)
+
+    class Obj:
+        def value_and_grad(self, u):
+            clock["t"] += 0.125
+            return (jnp.sum((u - 1.0) ** 2), {}), 2.0 * (u - 1.0)
+
+        def population_value(self, U):
+            clock["t"] += 0.25
+            return jnp.sum((U - 1.0) ** 2, axis=1)
+
+    class Space:
+        def lower(self):
+            return -5.0 * np.ones(3)
+
+        def upper(self):
+            return 5.0 * np.ones(3)
+
+    ts = study_tune.TuneSettings(budget=study_budget.Budget("seconds", 2.5), popsize=4, checkpoint_every=5)
+    plan = {"half": 1.0, "adam_steps": 100, "cmaes_generations": 100}
+    stages = []
+    st = study_tune.run_adam(Obj(), np.zeros(3), ts, plan, str(tmp_path / "adam.npz"), stages.append, "x", False)
+    assert st["step"] == 8 and st["stopped"].startswith("budget")
+    assert stages[-1] == "x:adam:8" and os.path.exists(tmp_path / "adam.npz")
+    assert st["best_loss"] == pytest.approx(min(h["loss"] for h in st["history"]))
+    r = study_tune.run_cmaes(Obj(), Space(), np.zeros(3), ts, plan, "x", False)
+    assert r["generations"] == 4 and r["seconds"] == pytest.approx(1.0)
+    assert r["loss"] == pytest.approx(float(np.sum((np.asarray(r["u"]) - 1.0) ** 2)))
+
+
 # ------------------------------------------------------------------------------ one quick study
 
 N, CHUNK = 24, 8
