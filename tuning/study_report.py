@@ -81,7 +81,7 @@ def pareto_figure(rows, controllers, path: str):
         tv = np.maximum([float(r["tv_u"]) for r in rs], 1e-9)
         rms = np.maximum([float(r["rms_e1"]) for r in rs], 1e-12)
         col = COLORS.get(c)
-        ax.scatter(tv, rms, s=4, alpha=0.25, color=col, lw=0)
+        ax.scatter(tv, rms, s=9, alpha=0.35, color=col, lw=0)
         mx, my = np.median(tv), np.median(rms)
         xq, yq = np.percentile(tv, [5, 95]), np.percentile(rms, [5, 95])
         ax.errorbar([mx], [my], xerr=[[mx - xq[0]], [xq[1] - mx]], yerr=[[my - yq[0]], [yq[1] - my]],
