@@ -12,6 +12,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .sensor import SensorConfig
+
 
 class PlantParams(NamedTuple):
     """Two-inertia servo with backlash, friction, disturbances and a torque limit (SPEC §1)."""
@@ -118,6 +120,7 @@ class SimConfig:
     record: bool = True  # return the per-step trajectory (False: metrics only)
     remat: bool = False  # jax.checkpoint the scan body (reverse mode stores only the carry per step)
     unroll: int = 1  # lax.scan unroll factor
+    sensor: SensorConfig = SensorConfig()  # measurement/actuation structure (default: ideal, no extra work)
 
     @property
     def n_steps(self) -> int:

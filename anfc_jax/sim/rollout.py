@@ -5,6 +5,13 @@ adaptive weights), torque limit, plant RK4 over [t_k, t_k+1] under zero-order ho
 divergence check, online metrics. The function is pure in (params, plant, ref, spec, x0),
 so it can be jit-compiled, vmapped over any of them and differentiated.
 
+Sensor (``sensor.py``): with ``cfg.sensor`` not ideal the controller sees the measured state
+(quantised, noisy angles, estimated speeds) and its torque reaches the plant ``delay``
+samples later; ``sensor`` (a ``SensorParams`` pytree, batchable like the plant) carries the
+numbers. The ideal ``cfg.sensor`` compiles the same program as without a sensor model.
+Metrics stay on the true state: e1 is always x1 − x_d of the plant; surfaces 2..4 are the
+controller's own (computed from what it measures).
+
 Divergence: when the plant state leaves |x_j| < cfg.div_bound, the tracking error leaves
 |e1| < cfg.div_error (the loop has lost the reference) or anything becomes non-finite, the
 whole loop state is frozen at its last good value and ``diverged`` is set; every returned
@@ -19,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import funnel, metrics, plant as plant_mod, references
+from . import funnel, metrics, plant as plant_mod, references, sensor as sensor_mod
 from . import controllers
 from .controllers import Measurement
 from .controllers.dsc import dsc_initial_errors
@@ -40,6 +47,12 @@ class Record(NamedTuple):
     viol: Any  # (T, 4) |e_i| >= F_i
     wnorm: Any  # (T, 2) ‖Ŵ1‖, ‖Ŵ2‖
     diverged: Any  # (T,) flagged divergent at or before t_k
+    x_meas: Any = None  # (T, 4) what the controller measured at t_k (None: ideal sensor, = x)
+
+    @property
+    def measured(self):
+        """(T, 4) the state as the controller saw it (``x`` for the ideal sensor)."""
+        return self.x if self.x_meas is None else self.x_meas
 
 
 class Result(NamedTuple):
@@ -63,6 +76,7 @@ class LoopCarry(NamedTuple):
     div: Any  # bool, diverged at or before t_k
     ref: tuple  # (x_d, ẋ_d) at t_k
     dist: Any  # plant disturbances over [t_k, t_k+1]
+    sens: Any = None  # sensor memory (speed estimator, torque delay line); None: ideal sensor
 
 
 class StepOut(NamedTuple):
@@ -78,57 +92,78 @@ class StepOut(NamedTuple):
     wnorm: Any  # (2,)
     div: Any  # diverged at or before t_k
     div_new: Any  # diverged at or before t_k+1
+    x_meas: Any = None  # (4,) measured state at t_k (None: ideal sensor)
 
 
-def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0):
+def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0, sensor=None):
     """``(carry0, step)`` of the closed loop; ``step(params, carry, k) -> (carry, StepOut)``.
 
     The one per-sample step that every scan over the loop uses (``_scan_rollout`` here, the
-    loss-accumulating scan of ``tuning.sim``): reference, controller, torque limit, plant RK4,
-    divergence check and freeze. ``params`` of the step may differ from those of the initial
-    state (e.g. wrapped for a gradient guard).
+    loss-accumulating scan of ``tuning.sim``): reference, sensor, controller, actuator delay,
+    torque limit, plant RK4, divergence check and freeze. ``params`` of the step may differ
+    from those of the initial state (e.g. wrapped for a gradient guard). ``sensor``: the
+    ``SensorParams`` of ``cfg.sensor`` (required unless that is ideal, ignored if it is).
     """
     ctrl = controllers.get(controller)
+    scfg = cfg.sensor
+    sensor_mod.check(scfg, sensor)
+    sens_on = not scfg.ideal
     dtype = jnp.result_type(x0)
     h = cfg.h
     t0 = jnp.zeros((), dtype)
     ref_c = references.split(ref)
     xd0, xdd0 = references.split_value_and_derivative(ref_c, t0)
-    cstate0 = ctrl.init(params, Measurement(t0, x0, xd0, xdd0, plant.u_max), cfg)
+    sens0, key, xm0 = None, None, x0
+    if sens_on:
+        key = sensor_mod.noise_key(sensor) if scfg.noise else None
+        sens0 = sensor_mod.init(scfg, sensor, x0, h)
+        xm0 = sensor_mod.measure(scfg, sensor, sens0, x0, 0, h, key)[0]
+    cstate0 = ctrl.init(params, Measurement(t0, xm0, xd0, xdd0, plant.u_max), cfg)
     carry0 = LoopCarry(plant_mod.unstack(x0), ctrl.split(cstate0), jnp.zeros((), bool), (xd0, xdd0),
-                       plant_mod.disturbances(t0, h, cfg.substeps, plant))
+                       plant_mod.disturbances(t0, h, cfg.substeps, plant), sens0)
 
     def step(p, carry: LoopCarry, k):
         # x_d(t_k) and the plant disturbances over [t_k, t_k+1] arrive in the carry, computed
         # by the previous sample: a carried value is materialised once, where a value computed
         # here is copied by XLA into every fusion that reads it (the sines once per run)
-        xs, css, div, (xd, xd_dot), dist = carry
+        xs, css, div, (xd, xd_dot), dist, sens = carry
         x, cs = jnp.stack(xs, axis=-1), ctrl.join(css)
         t = k.astype(dtype) * h
-        meas = Measurement(t, x, xd, xd_dot, plant.u_max)
+        xm = None
+        if sens_on:
+            xm, sens_new = sensor_mod.measure(scfg, sensor, sens, x, k, h, key)
+        meas = Measurement(t, x if xm is None else xm, xd, xd_dot, plant.u_max)
         cs_new, u_cmd, info = ctrl.step(p, cs, meas, cfg)
-        u = plant_mod.saturate(u_cmd, plant)
+        e = info.e
+        u_act = u_cmd
+        if sens_on:
+            e = jnp.concatenate([(x[0] - xd)[None], e[1:]])  # e1 of the true load angle
+            u_act, sens_new = sensor_mod.actuate(scfg, sens_new, u_cmd)
+        u = plant_mod.saturate(u_act, plant)
         xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist))
         css_new = ctrl.split(cs_new)
+        dyn_new = (css_new, sens_new) if sens_on else css_new
         ok = functools.reduce(jnp.logical_and, [jnp.abs(v) < cfg.div_bound for v in xs_new],
-                              _finite_tree((xs_new, css_new, u_cmd)) & (jnp.abs(xs[0] - xd) < cfg.div_error))
+                              _finite_tree((xs_new, dyn_new, u_cmd)) & (jnp.abs(xs[0] - xd) < cfg.div_error))
         div_new = div | ~ok
         freeze = lambda a, b: jnp.where(div_new, a, b)
         xs_next = jax.tree_util.tree_map(freeze, xs, xs_new)
         css_next = jax.tree_util.tree_map(freeze, css, css_new)
+        sens_next = jax.tree_util.tree_map(freeze, sens, sens_new) if sens_on else None
         t_next = (k + 1).astype(dtype) * h
         nxt = LoopCarry(xs_next, css_next, div_new, references.split_value_and_derivative(ref_c, t_next),
-                        plant_mod.disturbances(t_next, h, cfg.substeps, plant))
+                        plant_mod.disturbances(t_next, h, cfg.substeps, plant), sens_next)
         # a frozen (diverged) loop reports its last good values, never NaN or inf
         fin = lambda v: jnp.where(jnp.isfinite(v), v, 0.0)
-        return nxt, StepOut(t, x, xd, xd_dot, fin(u), fin(u_cmd), fin(info.e), info.wnorm, div, div_new)
+        return nxt, StepOut(t, x, xd, xd_dot, fin(u), fin(u_cmd), fin(e), info.wnorm, div, div_new,
+                            None if xm is None else fin(xm))
 
     return carry0, step
 
 
 def _scan_rollout(controller, cfg: SimConfig, params, plant: PlantParams, ref,
-                  spec: FunnelParams, x0):
-    carry0, step = closed_loop(controller, cfg, params, plant, ref, x0)
+                  spec: FunnelParams, x0, sensor=None):
+    carry0, step = closed_loop(controller, cfg, params, plant, ref, x0, sensor)
 
     def body(carry, k):
         lc, acc = carry
@@ -136,7 +171,8 @@ def _scan_rollout(controller, cfg: SimConfig, params, plant: PlantParams, ref,
         F = funnel.boundary(o.t, spec.phi0, spec.phiinf, spec.a).F
         viol, depth = funnel.violation(o.e, F)
         acc = metrics.acc_update(acc, o.t, o.t >= cfg.transient, o.e, viol, depth, o.u, o.div_new, cfg.h)
-        rec = Record(o.t, o.x, o.xd, o.xd_dot, o.u, o.u_cmd, o.e, F, viol, o.wnorm, o.div) if cfg.record else None
+        rec = Record(o.t, o.x, o.xd, o.xd_dot, o.u, o.u_cmd, o.e, F, viol, o.wnorm, o.div,
+                     o.x_meas) if cfg.record else None
         return (lc, acc), rec
 
     if cfg.remat:
@@ -148,7 +184,8 @@ def _scan_rollout(controller, cfg: SimConfig, params, plant: PlantParams, ref,
 
 @functools.lru_cache(maxsize=64)
 def make_rollout(controller: str, cfg: SimConfig):
-    """Jitted ``f(params, plant, ref, spec, x0) -> Result`` for a controller name and config."""
+    """Jitted ``f(params, plant, ref, spec, x0, sensor=None) -> Result`` for a controller name and
+    config (``sensor``: the ``SensorParams`` that ``cfg.sensor`` needs when it is not ideal)."""
     return jax.jit(functools.partial(_scan_rollout, controllers.get(controller), cfg))
 
 
@@ -175,33 +212,46 @@ def trim_reference(ref):
 
 
 def rollout(controller: str, params, plant: PlantParams, ref, spec: FunnelParams, cfg: SimConfig,
-            x0=None, jit: bool = True) -> Result:
-    """One closed-loop run (or a batch, if called inside vmap). x0 defaults to rest at 0."""
+            x0=None, jit: bool = True, sensor=None) -> Result:
+    """One closed-loop run (or a batch, if called inside vmap). x0 defaults to rest at 0.
+
+    ``sensor``: ``SensorParams`` for a non-ideal ``cfg.sensor`` (see ``sensor.from_spec``)."""
     if x0 is None:
         x0 = jnp.zeros((4,), jnp.result_type(float))
     ref = trim_reference(ref)
+    sensor_mod.check(cfg.sensor, sensor)
+    if cfg.sensor.ideal:
+        sensor = None
     if jit:
-        return make_rollout(controller, cfg)(params, plant, ref, spec, x0)
-    return _scan_rollout(controllers.get(controller), cfg, params, plant, ref, spec, x0)
+        return make_rollout(controller, cfg)(params, plant, ref, spec, x0, sensor)
+    return _scan_rollout(controllers.get(controller), cfg, params, plant, ref, spec, x0, sensor)
 
 
 def batch_rollout(controller: str, cfg: SimConfig, params, plant, ref, spec, x0=None,
-                  axes=(0, 0, 0, None)) -> Result:
-    """vmap of ``rollout`` with ``axes`` = batch axis (0) or None for (params, plant, ref, spec)."""
+                  axes=(0, 0, 0, None), sensor=None) -> Result:
+    """vmap of ``rollout`` with ``axes`` = batch axis (0) or None for (params, plant, ref, spec)
+    and, as an optional fifth entry, for ``sensor`` (default None: shared by the batch)."""
     if x0 is None:
         x0 = jnp.zeros((4,), jnp.result_type(float))
     ref = trim_reference(ref)
+    sensor_mod.check(cfg.sensor, sensor)
+    if cfg.sensor.ideal:
+        sensor = None
+    axes = tuple(axes)
+    if len(axes) == 4:
+        axes = axes + (None,)
     try:
-        f = _make_batch(controller, cfg, tuple(axes))
+        f = _make_batch(controller, cfg, axes)
     except TypeError:  # unhashable axes (e.g. a dict): not cached
-        f = _make_batch.__wrapped__(controller, cfg, tuple(axes))
-    return f(params, plant, ref, spec, x0)
+        f = _make_batch.__wrapped__(controller, cfg, axes)
+    return f(params, plant, ref, spec, x0, sensor)
 
 
 @functools.lru_cache(maxsize=64)
 def _make_batch(controller: str, cfg: SimConfig, axes: tuple):
     """Jitted vmap, cached: a new jax.jit per call would recompile on every call."""
-    return jax.jit(jax.vmap(functools.partial(_scan_rollout, controllers.get(controller), cfg), in_axes=(*axes, None)))
+    f = functools.partial(_scan_rollout, controllers.get(controller), cfg)
+    return jax.jit(jax.vmap(f, in_axes=(*axes[:4], None, axes[4])))
 
 
 def check_initial_errors(params, ref, cfg: SimConfig, x0=None, where: str = "anfc") -> np.ndarray:

@@ -1,0 +1,221 @@
+"""The measurement and actuation chain of a real servo, the same for every controller.
+
+Per sample t_k the controller sees ``meas.x = [θl_meas, ω̂l, θm_meas, ω̂m]`` instead of the
+plant state:
+
+* angles: true angle plus additive noise (standard deviation ``noise_*`` rad, a fixed
+  sample path: the noise of sample k is a pure function of (seed, k) through
+  ``jax.random.fold_in``, so it is the same under jit, vmap, sharding and resume), then
+  the encoder's quantiser ``Δ·round(θ/Δ)``, Δ = 2π/counts (0 counts = exact). The result
+  always lies on the count grid, as a counter delivers it;
+* speeds (``speed``): ``exact`` (the true speed), ``difference`` (backward difference of
+  the measured angle over h), ``filter`` (that difference through a first-order low-pass,
+  time constant ``speed_tau``, discretised exactly: a = exp(−h/τ)), ``observer`` (a
+  per-shaft tracking loop, see ``_observer``);
+* torque: the command computed at t_k is applied over [t_k+d, t_k+d+1) (``delay`` = d
+  samples; zero torque before), then limited to ±u_max by the rollout.
+
+Structure (which parts are on, the speed kind, d) is the frozen, hashable ``SensorConfig``
+held by ``SimConfig.sensor``; numbers are the ``SensorParams`` pytree, so jit, vmap and grad
+reach them. The ideal ``SensorConfig()`` makes the rollout skip this module entirely.
+
+Gradients (docs/sensors.md): the quantiser has a straight-through derivative (value =
+rounded, derivative = identity); the noise is a constant sample path.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+SPEED_KINDS = ("exact", "difference", "filter", "observer")
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorConfig:
+    """Static structure of the sensor and actuator model (changing a field recompiles)."""
+
+    quant_load: bool = False  # quantise the load angle (counts_load encoder)
+    quant_motor: bool = False  # quantise the motor angle
+    noise: bool = False  # add measurement noise to both angles
+    speed: str = "exact"  # one of SPEED_KINDS
+    delay: int = 0  # samples between computing a torque and applying it
+
+    def __post_init__(self):
+        if self.speed not in SPEED_KINDS:
+            raise ValueError(f"sensor.speed must be one of {SPEED_KINDS}, got {self.speed!r}")
+        if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
+            raise ValueError(f"sensor.delay must be an integer >= 0 (samples), got {self.delay!r}")
+
+    @property
+    def ideal(self) -> bool:
+        """True when the controller sees the exact state at once (the rollout skips the model)."""
+        return not (self.quant_load or self.quant_motor or self.noise) and self.speed == "exact" \
+            and self.delay == 0
+
+
+class SensorParams(NamedTuple):
+    """Numeric sensor values (a pytree: batch or differentiate over any of them)."""
+
+    counts_load: Any = 0.0  # counts per revolution of the load encoder (0 = exact)
+    counts_motor: Any = 0.0  # counts per revolution of the motor encoder (0 = exact)
+    noise_load: Any = 0.0  # rad, standard deviation of the load-angle noise
+    noise_motor: Any = 0.0  # rad, standard deviation of the motor-angle noise
+    speed_tau: Any = 1e-3  # s, time constant of the "filter" speed estimate
+    observer_bw: Any = 500.0  # rad/s, bandwidth of the "observer" (both poles at exp(−bw·h))
+    seed: Any = 0  # int, noise seed of this run
+
+
+class SensorState(NamedTuple):
+    """Sensor memory between samples, per shaft (load, motor); unused parts are None."""
+
+    prev: Any = None  # (θl, θm) measured angles at t_k−1 ("difference", "filter")
+    w: Any = None  # (ω̂l, ω̂m) speed estimates at t_k−1 ("filter", "observer")
+    th: Any = None  # (θ̂l, θ̂m) observer angle estimates at t_k−1 ("observer")
+    ubuf: Any = None  # d torque commands not yet applied, oldest first
+
+
+# ----------------------------------------------------------------------------- quantiser
+
+@jax.custom_jvp
+def quantize(theta, step):
+    """``step·round(θ/step)`` with a straight-through derivative: d/dθ = 1, d/dstep = 0."""
+    return step * jnp.round(theta / step)
+
+
+@quantize.defjvp
+def _quantize_jvp(primals, tangents):
+    theta, step = primals
+    return quantize(theta, step), tangents[0]
+
+
+def _encoder(theta, counts):
+    """Angle as a ``counts``-per-revolution encoder reads it (counts <= 0: exact)."""
+    on = counts > 0
+    step = (2.0 * math.pi) / jnp.where(on, counts, 1.0)
+    return jnp.where(on, quantize(theta, step), theta)
+
+
+# ----------------------------------------------------------------------------- estimators
+
+def _observer_gains(bw, h):
+    """Gains (α, β) of the tracking loop with both error poles at p = exp(−bw·h).
+
+    The error dynamics z² − (2 − α − β)z + (1 − α) have a double root p when α = 1 − p² and
+    β = (1 − p)²: critically damped for every bw·h > 0, so no tuning of a damping ratio.
+    """
+    p = jnp.exp(-bw * h)
+    return 1.0 - p * p, (1.0 - p) ** 2
+
+
+def _observer(th, w, y, alpha, beta, h):
+    """One sample of the α-β tracking loop on a measured angle y: predict θ̂ + h·ω̂, correct
+    with the residual r (θ̂ += α·r, ω̂ += β·r/h). Model-free (a double integrator), so every
+    controller gets the same estimate whatever it knows of the plant; type 2, so a constant
+    speed is tracked without error."""
+    r = y - (th + h * w)
+    return th + h * w + alpha * r, w + (beta / h) * r
+
+
+def init(cfg: SensorConfig, p: SensorParams, x0, h) -> SensorState:
+    """Sensor memory at t_0: the plant is taken to have moved at its initial speed before t_0
+    (at rest from rest), without noise or quantisation."""
+    th0, w0 = (x0[0], x0[2]), (x0[1], x0[3])
+    prev = tuple(a - h * b for a, b in zip(th0, w0))
+    kind = cfg.speed
+    return SensorState(
+        prev=prev if kind in ("difference", "filter") else None,
+        w=w0 if kind in ("filter", "observer") else None,
+        th=prev if kind == "observer" else None,
+        ubuf=tuple(jnp.zeros_like(x0[0]) for _ in range(cfg.delay)) if cfg.delay else None)
+
+
+def noise_key(p: SensorParams):
+    """Base key of the run's noise path (loop-invariant: build it once, outside the scan)."""
+    return jax.random.PRNGKey(p.seed)
+
+
+def measure(cfg: SensorConfig, p: SensorParams, s: SensorState, x, k, h, key=None):
+    """``(x_meas, s_new)``: the measurement at sample k of the true state x (4,), and the
+    speed estimator's memory for the next sample (``s.ubuf`` is passed through)."""
+    th, w_true = [x[0], x[2]], (x[1], x[3])
+    if cfg.noise:
+        n = jax.random.normal(jax.random.fold_in(key, k), (2,), jnp.result_type(x))
+        th = [th[0] + p.noise_load * n[0], th[1] + p.noise_motor * n[1]]
+    if cfg.quant_load:
+        th[0] = _encoder(th[0], p.counts_load)
+    if cfg.quant_motor:
+        th[1] = _encoder(th[1], p.counts_motor)
+    th = tuple(th)
+    kind = cfg.speed
+    if kind == "exact":
+        w, s_new = w_true, s
+    elif kind == "difference":
+        w = tuple((a - b) / h for a, b in zip(th, s.prev))
+        s_new = s._replace(prev=th)
+    elif kind == "filter":
+        a = jnp.exp(-h / p.speed_tau)
+        w = tuple(a * wo + (1.0 - a) * (y - yo) / h for wo, y, yo in zip(s.w, th, s.prev))
+        s_new = s._replace(prev=th, w=w)
+    else:
+        al, be = _observer_gains(p.observer_bw, h)
+        est = [_observer(t0, w0, y, al, be, h) for t0, w0, y in zip(s.th, s.w, th)]
+        w = (est[0][1], est[1][1])
+        s_new = s._replace(th=(est[0][0], est[1][0]), w=w)
+    return jnp.stack([th[0], w[0], th[1], w[1]]), s_new
+
+
+def actuate(cfg: SensorConfig, s: SensorState, u_cmd):
+    """``(u, s_new)``: the command that reaches the actuator now (before the torque limit),
+    i.e. the one computed ``cfg.delay`` samples ago, and the buffer with ``u_cmd`` queued."""
+    if not cfg.delay:
+        return u_cmd, s
+    return s.ubuf[0], s._replace(ubuf=s.ubuf[1:] + (u_cmd,))
+
+
+# ----------------------------------------------------------------------------- from a preset
+
+def _count(name, v):
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise ValueError(f"sensor.{name} must be an integer >= 0 (counts per revolution, 0 = exact), got {v!r}")
+    return v
+
+
+def _nonneg(name, v, positive=False):
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and \
+        (v > 0 if positive else v >= 0)
+    if not ok:
+        raise ValueError(f"sensor.{name} must be a finite number {'>' if positive else '>='} 0, got {v!r}")
+    return float(v)
+
+
+def from_spec(spec) -> tuple[SensorConfig, SensorParams]:
+    """``(SensorConfig, SensorParams)`` of a preset's sensor table (duck-typed: attributes
+    encoder_counts_load, encoder_counts_motor, noise_load, noise_motor, speed, speed_tau,
+    observer_bw, delay, seed). Raises ValueError naming the bad field."""
+    cl = _count("encoder_counts_load", spec.encoder_counts_load)
+    cm = _count("encoder_counts_motor", spec.encoder_counts_motor)
+    nl, nm = _nonneg("noise_load", spec.noise_load), _nonneg("noise_motor", spec.noise_motor)
+    if spec.speed not in SPEED_KINDS:
+        raise ValueError(f"sensor.speed must be one of {SPEED_KINDS}, got {spec.speed!r}")
+    tau = _nonneg("speed_tau", spec.speed_tau, positive=True)
+    bw = _nonneg("observer_bw", spec.observer_bw, positive=True)
+    seed = spec.seed
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 32:
+        raise ValueError(f"sensor.seed must be an integer in [0, 2**32), got {seed!r}")
+    delay = spec.delay
+    if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+        raise ValueError(f"sensor.delay must be an integer >= 0 (samples), got {delay!r}")
+    cfg = SensorConfig(quant_load=cl > 0, quant_motor=cm > 0, noise=(nl > 0 or nm > 0), speed=spec.speed,
+                       delay=delay)
+    return cfg, SensorParams(float(cl), float(cm), nl, nm, tau, bw, seed)
+
+
+def check(cfg: SensorConfig, p: Optional[SensorParams]) -> None:
+    """ValueError if the config needs sensor parameters and none were given."""
+    if p is None and not cfg.ideal:
+        raise ValueError(f"sensor parameters are required: cfg.sensor = {cfg} is not ideal "
+                         "(pass sensor=SensorParams(...), e.g. from sensor.from_spec)")
