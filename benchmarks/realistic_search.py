@@ -76,8 +76,24 @@ def stack(trees):
     return jax.tree_util.tree_map(lambda *a: np.stack(a), *trees)
 
 
-def score(base, speed, om, ctd, est, horizon, est0):
-    """Metrics of ANFC for each candidate on both cases: dict case -> metric arrays (n,)."""
+def plant_variants(pl):
+    """Plants a preset should also survive (robust mode): more backlash, heavier load, more friction."""
+    return [pl, pl._replace(alpha=0.02, r=100.0), pl._replace(J_l=1.3 * pl.J_l),
+            pl._replace(Fc_m=2 * pl.Fc_m, Fc_l=2 * pl.Fc_l, Fs_m=2 * pl.Fs_m, Fs_l=2 * pl.Fs_l)]
+
+
+def _worst(ms):
+    """Element-wise worst case over plant variants of metric dicts."""
+    out = {}
+    for k in ms[0]:
+        v = np.stack([m[k] for m in ms])
+        out[k] = v.any(0) if v.dtype == bool else v.max(0)
+    return out
+
+
+def score(base, speed, om, ctd, est, horizon, est0, robust=False):
+    """Metrics of ANFC for each candidate on both cases (worst over plant variants if
+    ``robust``): dict case -> metric arrays (n,)."""
     out = {}
     sps, params = [], []
     for i in range(len(om)):
@@ -90,8 +106,11 @@ def score(base, speed, om, ctd, est, horizon, est0):
     P, S = stack(params), stack(sps)
     for case in CASES:
         ref = references.paper_case(case, base.ramp)
-        r = batch_rollout("anfc", cfg, P, base.plant, ref, base.spec, axes=(0, None, None, None, 0), sensor=S)
-        out[case] = {k: np.asarray(v) for k, v in r.metrics.items()}
+        ms = []
+        for pl in (plant_variants(base.plant) if robust else [base.plant]):
+            r = batch_rollout("anfc", cfg, P, pl, ref, base.spec, axes=(0, None, None, None, 0), sensor=S)
+            ms.append({k: np.asarray(v) for k, v in r.metrics.items()})
+        out[case] = _worst(ms)
     return out
 
 
@@ -138,6 +157,7 @@ def main(argv=None):
     ap.add_argument("--speeds", default="observer,filter")
     ap.add_argument("--center", help="JSON written by --out: search around its result (its speed kind)")
     ap.add_argument("--e1-cap", type=float, default=0.01, help="rank only candidates with max|e1| after 2 s <= this")
+    ap.add_argument("--robust", action="store_true", help="score the worst case over plant_variants()")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -155,7 +175,7 @@ def main(argv=None):
         for rd in range(a.rounds):
             t0 = time.time()
             om, ctd, est = draw(rng, a.n, a.spread, center)
-            res = score(base, speed, om, ctd, est, a.horizon, est0[speed])
+            res = score(base, speed, om, ctd, est, a.horizon, est0[speed], a.robust)
             tv = np.max([res[c]["tv_u"] for c in CASES], axis=0)
             e1 = np.max([res[c]["max_abs_e1_after"] for c in CASES], axis=0)
             ok = np.logical_and.reduce([feasible(res[c], base.plant.u_max) for c in CASES]) & (e1 <= a.e1_cap)

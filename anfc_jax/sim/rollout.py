@@ -113,11 +113,11 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
     t0 = jnp.zeros((), dtype)
     ref_c = references.split(ref)
     xd0, xdd0 = references.split_value_and_derivative(ref_c, t0)
-    sens0, key, xm0 = None, None, x0
+    sens0, fx, xm0 = None, None, x0
     if sens_on:
-        key = sensor_mod.noise_key(sensor) if scfg.noise else None
+        fx = sensor_mod.fixed(scfg, sensor, h)  # loop invariants: noise key, filter/observer gains
         sens0 = sensor_mod.init(scfg, sensor, x0, h)
-        xm0 = sensor_mod.measure(scfg, sensor, sens0, x0, 0, h, key)[0]
+        xm0 = sensor_mod.measure(scfg, sensor, sens0, x0, 0, h, fx)[0]
     cstate0 = ctrl.init(params, Measurement(t0, xm0, xd0, xdd0, plant.u_max), cfg)
     carry0 = LoopCarry(plant_mod.unstack(x0), ctrl.split(cstate0), jnp.zeros((), bool), (xd0, xdd0),
                        plant_mod.disturbances(t0, h, cfg.substeps, plant), sens0)
@@ -131,7 +131,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
         t = k.astype(dtype) * h
         xm = None
         if sens_on:
-            xm, sens_new = sensor_mod.measure(scfg, sensor, sens, x, k, h, key)
+            xm, sens_new = sensor_mod.measure(scfg, sensor, sens, x, k, h, fx)
         meas = Measurement(t, x if xm is None else xm, xd, xd_dot, plant.u_max)
         cs_new, u_cmd, info = ctrl.step(p, cs, meas, cfg)
         e = info.e

@@ -133,17 +133,28 @@ def init(cfg: SensorConfig, p: SensorParams, x0, h) -> SensorState:
         ubuf=tuple(jnp.zeros_like(x0[0]) for _ in range(cfg.delay)) if cfg.delay else None)
 
 
-def noise_key(p: SensorParams):
-    """Base key of the run's noise path (loop-invariant: build it once, outside the scan)."""
-    return jax.random.PRNGKey(p.seed)
+class Fixed(NamedTuple):
+    """Loop invariants of a run's sensor (build once, outside the scan); unused parts None."""
+
+    key: Any = None  # base PRNG key of the noise path
+    a: Any = None  # e^(−h/τ) of the "filter" estimate
+    gains: Any = None  # (α, β) of the "observer"
 
 
-def measure(cfg: SensorConfig, p: SensorParams, s: SensorState, x, k, h, key=None):
+def fixed(cfg: SensorConfig, p: SensorParams, h) -> Fixed:
+    return Fixed(key=jax.random.PRNGKey(p.seed) if cfg.noise else None,
+                 a=jnp.exp(-h / p.speed_tau) if cfg.speed == "filter" else None,
+                 gains=_observer_gains(p.observer_bw, h) if cfg.speed == "observer" else None)
+
+
+def measure(cfg: SensorConfig, p: SensorParams, s: SensorState, x, k, h, fx: Optional[Fixed] = None):
     """``(x_meas, s_new)``: the measurement at sample k of the true state x (4,), and the
-    speed estimator's memory for the next sample (``s.ubuf`` is passed through)."""
+    speed estimator's memory for the next sample (``s.ubuf`` is passed through). ``fx``:
+    ``fixed(cfg, p, h)``, computed here if not given."""
+    fx = fixed(cfg, p, h) if fx is None else fx
     th, w_true = [x[0], x[2]], (x[1], x[3])
     if cfg.noise:
-        n = jax.random.normal(jax.random.fold_in(key, k), (2,), jnp.result_type(x))
+        n = jax.random.normal(jax.random.fold_in(fx.key, k), (2,), jnp.result_type(x))
         th = [th[0] + p.noise_load * n[0], th[1] + p.noise_motor * n[1]]
     if cfg.quant_load:
         th[0] = _encoder(th[0], p.counts_load)
@@ -157,11 +168,11 @@ def measure(cfg: SensorConfig, p: SensorParams, s: SensorState, x, k, h, key=Non
         w = tuple((a - b) / h for a, b in zip(th, s.prev))
         s_new = s._replace(prev=th)
     elif kind == "filter":
-        a = jnp.exp(-h / p.speed_tau)
+        a = fx.a
         w = tuple(a * wo + (1.0 - a) * (y - yo) / h for wo, y, yo in zip(s.w, th, s.prev))
         s_new = s._replace(prev=th, w=w)
     else:
-        al, be = _observer_gains(p.observer_bw, h)
+        al, be = fx.gains
         est = [_observer(t0, w0, y, al, be, h) for t0, w0, y in zip(s.th, s.w, th)]
         w = (est[0][1], est[1][1])
         s_new = s._replace(th=(est[0][0], est[1][0]), w=w)
