@@ -10,7 +10,13 @@ max|e1| after 2 s ≤ 0.01 rad, peak |u| < u_max) by TV(u) are re-run on the ful
 ANC at matched gains (k_anc,i = k_anfc,i/φ∞_i) and PID, under the same sensor.
 
     python benchmarks/realistic_search.py [--n 32] [--rounds 2] [--horizon 10] [--seed 0]
-        [--speeds observer,filter] [--out FILE.json]
+        [--speeds observer,filter] [--center FILE.json] [--robust] [--e1-cap E] [--out FILE.json]
+    python benchmarks/realistic_search.py --candidate 16,10,135,85/1,1.1,1,1/observer/320
+
+Found this way (float64, the searches of the h-sensor branch): observer speeds with
+bw = 320 rad/s, ω = (16, 10, 135, 85), CTD factors (1, 1.1, 1, 1); it survives every plant of
+``plant_variants`` plus α = 0.03, and on the paper cases (20 s) ANFC keeps max|e1| after 2 s at
+0.0028 / 0.0026 rad with TV(u) 508 / 482 N·m (ideal-sensor default ANFC: 298 / 202).
 
 A script for the preset's author, not a test: it prints a table and, with --out, writes JSON.
 """
@@ -158,6 +164,8 @@ def main(argv=None):
     ap.add_argument("--center", help="JSON written by --out: search around its result (its speed kind)")
     ap.add_argument("--e1-cap", type=float, default=0.01, help="rank only candidates with max|e1| after 2 s <= this")
     ap.add_argument("--robust", action="store_true", help="score the worst case over plant_variants()")
+    ap.add_argument("--candidate", help="OMEGA/CTD/SPEED/ESTIMATOR (e.g. 16,10,135,85/1,1.1,1,1/observer/320): "
+                                        "skip the search, run the full check of this one")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -165,6 +173,10 @@ def main(argv=None):
     est0 = {"observer": 300.0, "filter": 2e-3, "difference": 1.0}
     rng = np.random.default_rng(a.seed)
     best = []
+    if a.candidate:
+        om, ctd, speed, estv = a.candidate.split("/")
+        best = [(0.0, speed, [float(v) for v in om.split(",")], [float(v) for v in ctd.split(",")], float(estv), 0.0)]
+        a.rounds = 0
     center, speeds = None, a.speeds.split(",")
     if a.center:
         with open(a.center) as f:
