@@ -202,6 +202,9 @@ def test_bad_sensor_spec_names_the_field(field, value):
         sensor.from_spec(_spec(**{field: value}))
 
 
-def test_non_ideal_config_needs_sensor_params(default):
+def test_non_ideal_config_needs_sensor_params_and_a_valid_structure(default):
     with pytest.raises(ValueError, match="sensor parameters are required"):
         _run(default, "pid", default.sim, SensorConfig(delay=1), None)
+    for bad, field in ((SensorConfig(speed="kalman"), "sensor.speed"), (SensorConfig(delay=-2), "sensor.delay")):
+        with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+            _run(default, "pid", default.sim, bad, SensorParams())

@@ -24,7 +24,6 @@ rounded, derivative = identity); the noise is a constant sample path.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any, NamedTuple, Optional
 
@@ -34,21 +33,18 @@ import jax.numpy as jnp
 SPEED_KINDS = ("exact", "difference", "filter", "observer")
 
 
-@dataclasses.dataclass(frozen=True)
-class SensorConfig:
-    """Static structure of the sensor and actuator model (changing a field recompiles)."""
+class SensorConfig(NamedTuple):
+    """Static structure of the sensor and actuator model (changing a field recompiles).
+
+    Immutable and hashable (a field of the frozen ``SimConfig``). A NamedTuple rather than a
+    dataclass so that the JSON fingerprints and records that serialise a ``SimConfig`` carry
+    it as a plain list; ``check`` validates it where a loop is built."""
 
     quant_load: bool = False  # quantise the load angle (counts_load encoder)
     quant_motor: bool = False  # quantise the motor angle
     noise: bool = False  # add measurement noise to both angles
     speed: str = "exact"  # one of SPEED_KINDS
     delay: int = 0  # samples between computing a torque and applying it
-
-    def __post_init__(self):
-        if self.speed not in SPEED_KINDS:
-            raise ValueError(f"sensor.speed must be one of {SPEED_KINDS}, got {self.speed!r}")
-        if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
-            raise ValueError(f"sensor.delay must be an integer >= 0 (samples), got {self.delay!r}")
 
     @property
     def ideal(self) -> bool:
@@ -65,7 +61,7 @@ class SensorParams(NamedTuple):
     noise_load: Any = 0.0  # rad, standard deviation of the load-angle noise
     noise_motor: Any = 0.0  # rad, standard deviation of the motor-angle noise
     speed_tau: Any = 1e-3  # s, time constant of the "filter" speed estimate
-    observer_bw: Any = 500.0  # rad/s, bandwidth of the "observer" (both poles at exp(−bw·h))
+    observer_bw: Any = 300.0  # rad/s, bandwidth of the "observer" (both poles at exp(−bw·h))
     seed: Any = 0  # int, noise seed of this run
 
 
@@ -226,7 +222,13 @@ def from_spec(spec) -> tuple[SensorConfig, SensorParams]:
 
 
 def check(cfg: SensorConfig, p: Optional[SensorParams]) -> None:
-    """ValueError if the config needs sensor parameters and none were given."""
+    """ValueError if the config is malformed, or needs sensor parameters and none were given."""
+    if not isinstance(cfg, SensorConfig):
+        raise ValueError(f"sim.sensor must be a SensorConfig, got {cfg!r}")
+    if cfg.speed not in SPEED_KINDS:
+        raise ValueError(f"sensor.speed must be one of {SPEED_KINDS}, got {cfg.speed!r}")
+    if isinstance(cfg.delay, bool) or not isinstance(cfg.delay, int) or cfg.delay < 0:
+        raise ValueError(f"sensor.delay must be an integer >= 0 (samples), got {cfg.delay!r}")
     if p is None and not cfg.ideal:
         raise ValueError(f"sensor parameters are required: cfg.sensor = {cfg} is not ideal "
                          "(pass sensor=SensorParams(...), e.g. from sensor.from_spec)")
