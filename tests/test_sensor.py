@@ -123,6 +123,19 @@ def test_noise_is_a_seeded_sample_path(default):
         np.testing.assert_allclose(np.asarray(br.record.u[i]), np.asarray(one.record.u), rtol=1e-10, atol=1e-11)
 
 
+def test_run_seeds_depend_only_on_seed_and_global_index():
+    full = np.asarray(sensor.run_seeds(5, np.arange(8)))
+    np.testing.assert_array_equal(np.asarray(sensor.run_seeds(5, np.arange(4, 8))), full[4:])  # a later chunk
+    assert len(set(full.tolist())) == 8 and full.dtype == np.uint32
+    assert not np.array_equal(np.asarray(sensor.run_seeds(6, np.arange(8))), full)
+    # a uint32 seed drives the noise like any other: two runs of a batch get different paths
+    cfg = SensorConfig(noise=True)
+    x = jnp.zeros(4)
+    a, b = (np.asarray(sensor.measure(cfg, SensorParams(noise_load=1.0, seed=s), sensor.init(cfg, SensorParams(), x, 1e-3),
+                                      x, 3, 1e-3)[0]) for s in full[:2])
+    assert a[0] != b[0] and np.isfinite(a[0]) and abs(a[0]) < 10
+
+
 def _estimate(kind, h=1e-3, T=4000, A=7.0, w=2 * np.pi / 4, **kw):
     """Speed estimates of θl = A·sin(wt), θm = 2A·sin(wt), driven straight through measure()."""
     t = np.arange(T) * h

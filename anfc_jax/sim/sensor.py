@@ -183,6 +183,16 @@ def actuate(cfg: SensorConfig, s: SensorState, u_cmd):
     return s.ubuf[0], s._replace(ubuf=s.ubuf[1:] + (u_cmd,))
 
 
+def run_seeds(seed, index):
+    """Noise seeds of the runs ``index`` (int array) of a batch whose sensor has ``seed``: a
+    pure function of (seed, the run's global index), so chunking, sharding and resuming a
+    batch give every run the same noise path. uint32, to put in ``SensorParams.seed``."""
+    base = jax.random.PRNGKey(seed)
+    idx = jnp.asarray(index, jnp.uint32)
+    return jax.vmap(lambda i: jax.random.bits(jax.random.fold_in(base, i), dtype=jnp.uint32))(idx.reshape(-1)) \
+        .reshape(idx.shape)
+
+
 # ----------------------------------------------------------------------------- from a preset
 
 def _count(name, v):
