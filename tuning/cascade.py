@@ -32,6 +32,8 @@ import math
 
 import numpy as np
 
+from anfc_jax.sim import controllers
+
 _OMEGA_R_DEFAULT = math.sqrt(1000.0 * (1 / 0.2 + 1 / 0.01))
 C4 = 400.0 / _OMEGA_R_DEFAULT
 RATIOS = (0.05, 0.15, 0.375, 1.0)
@@ -50,8 +52,8 @@ def cascade_params(preset, controller: str):
 
     Returns params for the "derived" gain form (the caller switches ``sim.gain_form``).
     """
-    if controller not in ("anfc", "anc"):
-        raise ValueError(f"the cascade initialisation is defined for anfc and anc, not {controller!r}")
+    if not controllers.get(controller).dsc:
+        raise ValueError(f"the cascade initialisation is defined for the DSC controllers, not {controller!r}")
     base = preset.params(controller)
     mdl = preset.model
     w = bandwidths(mdl, preset.sim.h)
@@ -67,5 +69,5 @@ def cascade_params(preset, controller: str):
     s = w[3] / 400.0
     lam_row = np.array([LAM_REF[0] * s, LAM_REF[1] * s, LAM_REF[2] * s * s, LAM_REF[3] * s * s])
     lam = np.tile(lam_row, (4, 1))
-    k = w.copy() if controller == "anc" else 3.0 * w * phiinf
+    k = 3.0 * w * phiinf if controllers.get(controller).own_funnel else w.copy()
     return base._replace(k=k, lam=lam, m=np.full(4, 0.5), phi0=phi0, phiinf=phiinf, a=a)

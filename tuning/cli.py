@@ -1,7 +1,9 @@
 """``anfc-tune``: gradient-based (optax) gain tuning of ANFC, ANC and PID.
 
-    anfc-tune --preset P --controller {anfc,anc,pid} [--params k,lam,...] --steps N
-              --batch B --out DIR [--resume]
+    anfc-tune --preset P --controller C [--params k,lam,...] --steps N --batch B --out DIR [--resume]
+
+(C: a registered controller, ``anfc_jax.sim.controllers.names()``). The options fill a
+``config.TuneConfig``; ``pipeline.tune`` runs the job.
 
 Writes DIR/tuned.toml (a complete preset for ``anfc simulate`` / ``anfc reproduce``),
 DIR/history.json, DIR/loss.png, DIR/before_after.png and DIR/checkpoint.npz. Bad input
@@ -13,8 +15,10 @@ import argparse
 import math
 
 from anfc_jax.cli import common as cliutil
+from anfc_jax.sim import controllers
 
-from .run import TuneConfig
+from .config import DEFAULT_LR, TuneConfig
+from .space import DEFAULT_PARAMS
 
 PROG = "anfc-tune"
 
@@ -42,9 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                                        "differentiable closed loop (optax), with a CMA-ES baseline.")
     a = p.add_argument
     a("--preset", default=d.preset, help="preset name or TOML path (default: %(default)s)")
-    a("--controller", default=d.controller, help="anfc | anc | pid (default: %(default)s)")
-    a("--params", default=None, help="comma list of tuned parameters, e.g. k,lam,phiinf2 (default: anfc "
-                                     "k,lam,phiinf2,phiinf3,phiinf4; anc k,lam; pid kp,ki,kd)")
+    a("--controller", default=d.controller, help=f"{' | '.join(controllers.names())} (default: %(default)s)")
+    a("--params", default=None, help="comma list of tuned parameters, e.g. k,lam,phiinf2 (default: "
+                                     + "; ".join(f"{k} {v}" for k, v in DEFAULT_PARAMS.items()) + ")")
     a("--bounds", default="", help="NAME=LO:HI,... bounds of tuned parameters (default: wide, see docs)")
     a("--steps", type=_int, default=d.steps, help="optimiser steps (default: %(default)s)")
     a("--batch", type=_int, default=d.batch, help="(reference, plant draw) pairs per step (default: %(default)s)")
@@ -53,8 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     a("--overwrite", action="store_true", help="start again in a DIR that already has a checkpoint")
     a("--stop-after", type=_int, default=None, help="stop after this many steps in this invocation")
     a("--horizon", type=_float, default=d.horizon, help="training horizon in s (default: %(default)s)")
-    a("--lr", type=_float, default=None, help="Adam learning rate in log-units (default: anfc 0.02, anc 0.05, "
-                                             "pid 0.1)")
+    a("--lr", type=_float, default=None, help="Adam learning rate in log-units (default: "
+                                             + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_LR.items()) + ")")
     a("--schedule", default=d.schedule, help="cosine | constant (default: %(default)s)")
     a("--clip", type=_float, default=d.clip, help="gradient global-norm clip (default: %(default)s)")
     a("--patience", type=_int, default=d.patience, help="early stop after N steps without improvement (0 = off)")
@@ -88,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _run(argv) -> int:
     args = build_parser().parse_args(argv)
     cliutil.enable_x64(args.dtype)
-    from .run import tune
+    from .pipeline import tune
 
     kw = {k: v for k, v in vars(args).items()
           if k not in ("out", "resume", "overwrite", "stop_after", "no_figures", "quiet")}

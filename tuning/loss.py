@@ -29,7 +29,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-PARTS = ("barrier", "track", "effort", "smooth", "diverged", "width")
+PARTS = ("barrier", "track", "effort", "smooth", "diverged", "width")  # loss parts = weight names
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,9 +51,6 @@ class LossConfig:
         return dataclasses.replace(self, **kw)
 
 
-WEIGHT_KEYS = ("barrier", "track", "effort", "smooth", "diverged", "width")
-
-
 def parse_weights(text: str | None, base: LossConfig) -> LossConfig:
     """'barrier=10,track=1' -> LossConfig with those weights."""
     if not text:
@@ -66,8 +63,8 @@ def parse_weights(text: str | None, base: LossConfig) -> LossConfig:
         if "=" not in item:
             raise ValueError(f"--weights: expected NAME=VALUE, got {item!r}")
         k, v = (s.strip() for s in item.split("=", 1))
-        if k not in WEIGHT_KEYS:
-            raise ValueError(f"--weights: unknown weight {k!r}; allowed: {list(WEIGHT_KEYS)}")
+        if k not in PARTS:
+            raise ValueError(f"--weights: unknown weight {k!r}; allowed: {list(PARTS)}")
         try:
             f = float(v)
         except ValueError:

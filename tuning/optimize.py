@@ -14,6 +14,7 @@ backward), so "the same number of rollouts" means steps = generations·P.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import Callable, Optional
@@ -69,6 +70,19 @@ def state_from_arrays(arrays: dict, meta: dict, c: AdamConfig) -> dict:
             "elapsed": float(meta["elapsed"]), "stopped": str(meta.get("stopped", ""))}
 
 
+@functools.lru_cache(maxsize=16)
+def _update_fn(c: AdamConfig):
+    """The jitted Adam update of a configuration (one compile per configuration, not per call)."""
+    opt = make_optimizer(c)
+
+    @jax.jit
+    def update(u, opt_state, g):
+        upd, opt_state = opt.update(g, opt_state, u)
+        return optax.apply_updates(u, upd), opt_state
+
+    return update
+
+
 def run_adam(value_and_grad: Callable, s: dict, c: AdamConfig, stop_after: Optional[int] = None,
              on_step: Optional[Callable] = None, checkpoint: Optional[Callable] = None,
              checkpoint_every: int = 10) -> dict:
@@ -77,13 +91,7 @@ def run_adam(value_and_grad: Callable, s: dict, c: AdamConfig, stop_after: Optio
     value_and_grad(u) -> ((loss, parts), grad). The loss recorded at step i is that of the
     point *before* update i, so the best point is always one whose loss was measured.
     """
-    opt = make_optimizer(c)
-
-    @jax.jit
-    def update(u, opt_state, g):
-        upd, opt_state = opt.update(g, opt_state, u)
-        return optax.apply_updates(u, upd), opt_state
-
+    update = _update_fn(c)
     done_here = 0
     t_start = time.perf_counter() - s["elapsed"]
     while s["step"] < c.steps and not s["stopped"]:
@@ -115,6 +123,11 @@ def run_adam(value_and_grad: Callable, s: dict, c: AdamConfig, stop_after: Optio
         if checkpoint and (s["step"] % checkpoint_every == 0 or s["step"] >= c.steps or s["stopped"]):
             checkpoint(s)
     return s
+
+
+def cmaes_generations(adam_steps: int, popsize: int) -> int:
+    """CMA-ES generations at the rollouts of ``adam_steps`` Adam steps: ⌊steps/P⌋, at least 1."""
+    return max(1, adam_steps // popsize)
 
 
 def run_cmaes(population_value: Callable, u0: np.ndarray, lower: np.ndarray, upper: np.ndarray,

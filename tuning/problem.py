@@ -1,13 +1,19 @@
-"""Tuning problems: a batch of (reference, plant draw) pairs, the objective, and held-out scoring.
+"""Tuning problems: a batch of (reference, plant draw) pairs and the objective over it.
 
-Plant draws perturb J_m, J_l, b_m, b_l, k, α and the friction levels (motor and load,
-Coulomb and static together) by independent uniform factors in [1 − p, 1 + p]. The
-backlash smoothness is lowered to r = 2/α where a larger α would otherwise give negative
-stiffness inside the gap (SPEC §1). The controller's model stays nominal.
+The draws are the shared generators of ``anfc_jax.experiments``, so tuning, compare and
+sweep mean the same thing by a perturbed plant and by a reference family:
 
-References are ramped sines and two-tone multisines from rest (amplitudes 3..9 rad,
-periods 3..8 s, the range of the paper's cases). The tuning batch starts with the paper's
-two cases on the nominal plant; held-out sets use another seed and only random pairs.
+* plants: ``plant_draws.draw("perturbed", ...)``: J_m, J_l, b_m, b_l, k, α and the
+  Coulomb/static friction levels scaled by independent uniform factors in [1 − p, 1 + p];
+  r is rescaled with α so that r·α, the backlash shape, is kept. The controller's model
+  stays nominal.
+* references: ``families.generate`` of the families ``REF_FAMILIES`` (sines and 2–4-tone
+  multisines from rest, feasibility-scaled to the plant's speed and acceleration limits).
+
+Case i draws from the generators' own seeding (``default_rng([seed, 0 or 1, i])``), so a
+case does not depend on the batch size. The training batch starts with the paper's two
+cases on the nominal plant (cases 0 and 1), then cases 2..B−1; the held-out set uses the
+seed ``seed + HOLDOUT_SEED_OFFSET`` and only random cases.
 """
 from __future__ import annotations
 
@@ -19,66 +25,52 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax.sim import references
-from anfc_jax.sim.params import FunnelParams, PlantParams, SimConfig
+from anfc_jax.experiments import families, plant_draws
+from anfc_jax.sim import controllers, references
+from anfc_jax.sim.params import FunnelParams, SimConfig
 
 from . import loss as loss_mod
 from . import sim
 from .space import ParamSpace
 
-
-PERTURBED = ("J_m", "J_l", "b_m", "b_l", "k", "alpha")
+REF_FAMILIES = ("sine", "multisine")
 HOLDOUT_SEED_OFFSET = 100_003
 
 
 def stack_tree(items):
+    """Stack pytrees of the same structure along a new leading (batch) axis, as float arrays."""
     return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x, dtype=float) for x in xs]), *items)
 
 
-def plant_draws(plant: PlantParams, n: int, perturb: float, rng: np.random.Generator,
-                n_nominal: int = 0) -> list:
-    out = []
-    for i in range(n):
-        if i < n_nominal or perturb == 0:
-            out.append(plant)
-            continue
-        f = rng.uniform(1.0 - perturb, 1.0 + perturb, size=len(PERTURBED) + 2)
-        kw = {name: getattr(plant, name) * f[j] for j, name in enumerate(PERTURBED)}
-        fm, fl = f[-2], f[-1]
-        kw.update(Fc_m=plant.Fc_m * fm, Fs_m=plant.Fs_m * fm, Fc_l=plant.Fc_l * fl, Fs_l=plant.Fs_l * fl)
-        if kw["alpha"] > 0:
-            kw["r"] = min(plant.r, 2.0 / kw["alpha"])
-        out.append(plant._replace(**kw))
-    return out
+def _concat(a, b):
+    return jax.tree_util.tree_map(lambda x, y: np.concatenate([x, y]), a, b)
 
 
-def ref_draws(n: int, rng: np.random.Generator, ramp: float, paper_first: bool) -> list:
-    out = []
-    if paper_first:
-        out += [references.paper_case(c, ramp=ramp) for c in references.PAPER_CASES][:n]
-    while len(out) < n:
-        if rng.uniform() < 0.5:
-            out.append(references.sine(rng.uniform(3.0, 9.0), rng.uniform(3.0, 8.0), ramp=ramp))
-        else:
-            a = rng.uniform(3.0, 9.0)
-            share = rng.uniform(0.5, 0.85)
-            out.append(references.multisine([a * share, a * (1 - share)],
-                                            [rng.uniform(4.0, 8.0), rng.uniform(1.5, 4.0)], ramp=ramp))
-    return out
+def draw_cases(preset, indices, perturb: float, seed: int, horizon: float):
+    """Stacked (plants, refs) of random cases ``indices``: perturbed plants, REF_FAMILIES."""
+    idx = [int(i) for i in indices]
+    refs, _ = families.generate(idx, REF_FAMILIES, seed, horizon, preset.ramp)
+    kind = "perturbed" if perturb > 0 else "nominal"
+    plants = [plant_draws.draw(kind, np.random.default_rng([int(seed), 1, i]), preset.plant, 100.0 * perturb,
+                               horizon) for i in idx]
+    return stack_tree(plants), refs
 
 
-def training_set(preset, batch: int, perturb: float, seed: int):
-    rng = np.random.default_rng(seed)
-    refs = ref_draws(batch, rng, preset.ramp, paper_first=True)
-    plants = plant_draws(preset.plant, batch, perturb, rng, n_nominal=min(batch, 2))
-    return stack_tree(plants), references.stack(refs)
+def training_set(preset, batch: int, perturb: float, seed: int, horizon: float):
+    """B training pairs: the paper's two cases on the nominal plant, then random cases 2..B−1."""
+    n_paper = min(batch, len(references.PAPER_CASES))
+    plants = stack_tree([preset.plant] * n_paper)
+    refs = references.stack([references.paper_case(c, ramp=preset.ramp)
+                             for c in references.PAPER_CASES[:n_paper]])
+    if batch > n_paper:
+        p, r = draw_cases(preset, range(n_paper, batch), perturb, seed, horizon)
+        plants, refs = _concat(plants, p), _concat(refs, r)
+    return plants, refs
 
 
-def holdout_set(preset, n: int, perturb: float, seed: int):
-    rng = np.random.default_rng(seed + HOLDOUT_SEED_OFFSET)
-    refs = ref_draws(n, rng, preset.ramp, paper_first=False)
-    plants = plant_draws(preset.plant, n, perturb, rng)
-    return stack_tree(plants), references.stack(refs)
+def holdout_set(preset, n: int, perturb: float, seed: int, horizon: float):
+    """n held-out pairs, all random, from another seed than the training batch."""
+    return draw_cases(preset, range(n), perturb, seed + HOLDOUT_SEED_OFFSET, horizon)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,8 +102,8 @@ def objective_loss(st: Static, u, base, plants, refs, spec, phiinf_start):
     p = space.apply(u, base)
     dtype = jnp.result_type(u)
     x0 = jnp.zeros((4,), dtype)
-    f = functools.partial(sim.loss_rollout, space.controller, st.cfg, st.lc, space.controller == "anfc",
-                          st.segment, st.truncate)
+    own = controllers.get(space.controller).own_funnel
+    f = functools.partial(sim.loss_rollout, space.controller, st.cfg, st.lc, own, st.segment, st.truncate)
     acc = jax.vmap(f, in_axes=(None, 0, 0, None, None, None))(p, plants, refs, spec, phiinf_start[0], x0)
     parts = loss_mod.finish(acc, st.lc)
     per_run = sum(parts.values())
@@ -131,7 +123,7 @@ _value_and_grad = jax.jit(jax.value_and_grad(objective_loss, argnums=1, has_aux=
 _value = jax.jit(objective_loss, static_argnums=0)
 
 
-def _population(st: "Static", U, *args):
+def _population(st: Static, U, *args):
     return jax.vmap(lambda u: objective_loss(st, u, *args)[0])(U)
 
 
@@ -163,32 +155,17 @@ class Objective:
         return _population_value(self.static, U, *self._args())
 
 
-def summarise(metrics: dict, horizon: float) -> dict:
-    """Held-out scores from a batch of ``anfc_jax.rollout`` metrics.
+def start_phiinf(params, spec: FunnelParams) -> np.ndarray:
+    """φ∞ of a start point: the spec's φ∞1, then the controller's own inner widths (if any)."""
+    p = np.asarray(getattr(params, "phiinf", spec.phiinf), float).copy()
+    p[0] = float(np.asarray(spec.phiinf)[0])
+    return p
 
-    A diverged run counts every sample from its divergence on as a violation.
-    """
-    res_metrics = metrics
-    m = {k: np.asarray(v) for k, v in res_metrics.items()}
-    div = m["diverged"].astype(bool)
-    t_div = np.where(np.isfinite(m["t_diverged"]), m["t_diverged"], horizon)
-    lost = np.clip(1.0 - t_div / horizon, 0.0, 1.0)
-    per_surf = m["violation_fraction_per_surface"]  # (B, 4)
-    per_surf = np.where(div[:, None], np.maximum(per_surf, lost[:, None]), per_surf)
-    e1_after = np.where(div, np.inf, m["max_abs_e1_after"])
 
-    def num(x):
-        return float(x) if np.isfinite(x) else None
-
-    return {
-        "n_runs": int(div.size),
-        "horizon_s": float(horizon),
-        "violation_rate": float(np.mean(per_surf[:, 0])),
-        "violation_rate_per_surface": [float(v) for v in np.mean(per_surf, axis=0)],
-        "runs_with_violation": int(np.sum(per_surf[:, 0] > 0)),
-        "runs_with_violation_any_surface": int(np.sum(np.any(per_surf > 0, axis=1))),
-        "n_diverged": int(np.sum(div)),
-        "max_abs_e1_after": num(np.max(e1_after)),  # None if any run diverged
-        "median_max_abs_e1_after": num(np.median(e1_after)),
-        "rms_e1_after_mean": num(np.mean(m["rms_e1_after"][~div])) if (~div).any() else None,
-    }
+def make_objective(s, base, gain_form: str, plants, refs, spec: FunnelParams) -> Objective:
+    """The objective of a validated job (``config.Setup``) around the start ``base``."""
+    c = s.cfg
+    cfg = s.preset.sim.replace(horizon=float(c.horizon), gain_form=gain_form, record=False, remat=False)
+    seg = int(round(c.truncate / cfg.h)) if c.truncate else c.segment
+    st = Static(s.space, cfg, s.lc, seg, bool(c.truncate))
+    return Objective(st, base, plants, refs, spec, start_phiinf(base, spec))

@@ -8,8 +8,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from anfc_jax import io  # noqa: E402
+from anfc_jax.sim import controllers  # noqa: E402
 
-PARTS = ("barrier", "track", "effort", "smooth", "diverged", "width")
+from .loss import PARTS  # noqa: E402
 
 
 def loss_curve(history: list, baseline: dict | None, path: str, batch: int) -> None:
@@ -57,7 +58,7 @@ def before_after(before: dict, after: dict, controller: str, path: str, names=("
         ax.set_xlabel("t (s)")
         ax.legend(fontsize=8, loc="upper right")
         ax = axes[r, 1]
-        n_s = 4 if controller == "anfc" else 1
+        n_s = 4 if controllers.get(controller).own_funnel else 1
         for i in range(n_s):
             ax.semilogy(t, np.abs(a["e"][:, i]) / a["F"][:, i] + 1e-12, lw=0.8, label=f"|e{i + 1}|/F{i + 1}")
         ax.axhline(1.0, color="k", lw=1)

@@ -1,8 +1,8 @@
-"""The closed loop of ``anfc_jax.rollout`` with the loss accumulated online, for reverse mode.
+"""The closed loop of ``anfc_jax.sim.rollout`` with the loss accumulated online, for reverse mode.
 
-The per-sample step is the rollout's own (``anfc_jax.rollout.closed_loop``: controller step,
-torque limit, plant RK4, divergence freeze; ``tests/test_tuning.py`` checks the two scans
-agree); this scan differs from ``anfc_jax.rollout`` in three things tuning needs:
+The per-sample step is the rollout's own (``anfc_jax.sim.rollout.closed_loop``: controller step,
+torque limit, plant RK4, divergence freeze; ``tests/test_tuning_objective.py`` checks the
+two scans agree); this scan differs from ``anfc_jax.sim.rollout`` in three things tuning needs:
 
 * the loss parts are summed inside the scan from the per-sample record quantities (e, F,
   u, diverged), so no T-long trajectory is kept for the backward pass;
@@ -21,8 +21,6 @@ overflow) is replaced by 0 where it enters the sample step, so one bad sample ca
 the whole gradient into NaN.
 """
 from __future__ import annotations
-
-import math
 
 import jax
 import jax.numpy as jnp
@@ -49,11 +47,6 @@ def _guard_bwd(_, ct):
 
 
 guard.defvjp(_guard_fwd, _guard_bwd)
-
-
-def sqrt_segment(n: int) -> int:
-    """The segment length that minimises T/S + S (two-level checkpointing)."""
-    return max(1, int(round(math.sqrt(n))))
 
 
 def loss_rollout(controller: str, cfg: SimConfig, lc: loss_mod.LossConfig, own_funnel: bool,
@@ -102,5 +95,3 @@ def loss_rollout(controller: str, cfg: SimConfig, lc: loss_mod.LossConfig, own_f
     if tail:
         carry, _ = seg_fn(carry, ks[n_seg * S:])
     return carry[1]
-
-

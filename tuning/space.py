@@ -29,22 +29,39 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# family -> (controllers, shape, kind, default bounds, description)
+from anfc_jax.sim import controllers
+
+# Which controllers a family applies to, from the registry's properties (never a name list).
+DSC = "dsc"  # the DSC designs: gains, CTDs, adaptation, ESN
+FUNNEL = "own_funnel"  # controllers with funnels of their own
+PID_TABLE = "section:pid"  # controllers whose parameters are the [pid] table
+
+# family -> (scope, shape, kind, default bounds, description)
 FAMILIES = {
-    "k": (("anfc", "anc"), (4,), "log", (1e-3, 1e6), "DSC gains k_i"),
-    "lam": (("anfc", "anc"), (4, 4), "log", (1e-3, 1e7), "CTD λ_ij (row i = stage i)"),
-    "m": (("anfc", "anc"), (4,), "logit", (0.05, 0.95), "CTD exponents m_i"),
-    "phi0": (("anfc",), (4,), "log", (1e-5, 1e4), "funnel φ0_i"),
-    "phiinf": (("anfc",), (4,), "log", (1e-5, 1e4), "funnel φ∞_i"),
-    "a": (("anfc",), (4,), "log", (1e-3, 1e3), "funnel decay a_i (1/s)"),
-    "gamma": (("anfc", "anc"), (2,), "log", (1e-4, 1e6), "adaptation gains Γ1, Γ2"),
-    "sigma": (("anfc", "anc"), (2,), "log", (1e-6, 1e2), "σ-modification σ1, σ2"),
-    "esn_gain": (("anfc", "anc"), (), "log", (1e-3, 1e3), "ESN input scale (input_gain)"),
-    "esn_leak": (("anfc", "anc"), (), "log", (1e-3, 1e3), "ESN leak"),
-    "kp": (("pid",), (), "log", (1e-3, 1e5), "PID kp (N·m/rad)"),
-    "ki": (("pid",), (), "log", (1e-4, 1e5), "PID ki (N·m/(rad·s))"),
-    "kd": (("pid",), (), "log", (1e-4, 1e4), "PID kd (N·m·s/rad)"),
+    "k": (DSC, (4,), "log", (1e-3, 1e6), "DSC gains k_i"),
+    "lam": (DSC, (4, 4), "log", (1e-3, 1e7), "CTD λ_ij (row i = stage i)"),
+    "m": (DSC, (4,), "logit", (0.05, 0.95), "CTD exponents m_i"),
+    "phi0": (FUNNEL, (4,), "log", (1e-5, 1e4), "funnel φ0_i"),
+    "phiinf": (FUNNEL, (4,), "log", (1e-5, 1e4), "funnel φ∞_i"),
+    "a": (FUNNEL, (4,), "log", (1e-3, 1e3), "funnel decay a_i (1/s)"),
+    "gamma": (DSC, (2,), "log", (1e-4, 1e6), "adaptation gains Γ1, Γ2"),
+    "sigma": (DSC, (2,), "log", (1e-6, 1e2), "σ-modification σ1, σ2"),
+    "esn_gain": (DSC, (), "log", (1e-3, 1e3), "ESN input scale (input_gain)"),
+    "esn_leak": (DSC, (), "log", (1e-3, 1e3), "ESN leak"),
+    "kp": (PID_TABLE, (), "log", (1e-3, 1e5), "PID kp (N·m/rad)"),
+    "ki": (PID_TABLE, (), "log", (1e-4, 1e5), "PID ki (N·m/(rad·s))"),
+    "kd": (PID_TABLE, (), "log", (1e-4, 1e4), "PID kd (N·m·s/rad)"),
 }
+
+
+def applies(family: str, controller: str) -> bool:
+    """Whether a family of FAMILIES is a parameter of a registered controller."""
+    scope = FAMILIES[family][0]
+    e = controllers.get(controller)
+    if scope.startswith("section:"):
+        return e.section == scope.split(":", 1)[1]
+    return bool(getattr(e, scope))
+
 
 TAU = 0.25  # log-units, softness of the bound walls
 
@@ -70,21 +87,32 @@ class Entry(NamedTuple):
 
 
 def _names_for(controller: str) -> list[str]:
-    return [f for f, spec in FAMILIES.items() if controller in spec[0]]
+    return [f for f in FAMILIES if applies(f, controller)]
+
+
+def _split_name(token: str):
+    """'lam2_3' -> ('lam', '2_3'); 'phi02' -> ('phi0', '2'); 'k' -> ('k', None); unknown -> (None, None).
+
+    The longest family name that prefixes the token wins, so families ending in a digit (phi0)
+    take an index too."""
+    for fam in sorted(FAMILIES, key=len, reverse=True):
+        rest = token[len(fam):]
+        if token.startswith(fam) and (not rest or re.fullmatch(r"\d+(?:_\d+)?", rest)):
+            return fam, rest or None
+    return None, None
 
 
 def _parse_name(token: str, controller: str) -> tuple[str, list[tuple]]:
     """'lam2_3' -> ('lam', [(1, 2)]); 'k' -> ('k', all indices)."""
-    allowed = _names_for(controller)
-    m = re.fullmatch(r"([a-z_]+?)(\d+(?:_\d+)?)?", token)
-    fam = m.group(1) if m else None
-    if fam not in FAMILIES or controller not in FAMILIES[fam][0]:
+    fam, index = _split_name(token)
+    if fam is None or not applies(fam, controller):
         raise ValueError(f"--params: unknown parameter {token!r} for controller {controller}; "
-                         f"allowed: {allowed} (optionally with a 1-based index, e.g. k3, lam2_3, phiinf2)")
+                         f"allowed: {_names_for(controller)} (optionally with a 1-based index, e.g. k3, "
+                         f"lam2_3, phiinf2)")
     shape = FAMILIES[fam][1]
-    if m.group(2) is None:
+    if index is None:
         return fam, [tuple(int(i) for i in ix) for ix in np.ndindex(*shape)] if shape else [()]
-    idx = tuple(int(s) - 1 for s in m.group(2).split("_"))
+    idx = tuple(int(s) - 1 for s in index.split("_"))
     if len(shape) == 0 or len(idx) > len(shape) or any(not 0 <= i < n for i, n in zip(idx, shape)):
         raise ValueError(f"--params: index of {token!r} out of range; {fam} has shape {shape} "
                          f"(indices are 1-based)")
@@ -109,12 +137,21 @@ def parse_bounds(text: str | None) -> dict:
             lo, hi = float(lo_s), float(hi_s)
         except ValueError:
             raise ValueError(f"--bounds: {name}: LO and HI must be numbers, got {rng!r}") from None
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise ValueError(f"--bounds: {name}: bounds must be finite, got {rng!r}")
-        if not lo < hi:
-            raise ValueError(f"--bounds: {name}: lower bound must be < upper bound, got {lo:g}:{hi:g}")
-        out[name.strip()] = (lo, hi)
+        out[name.strip()] = check_bounds(name.strip(), (lo, hi))
     return out
+
+
+def check_bounds(name: str, pair) -> tuple:
+    """(lo, hi) as floats if a pair of finite numbers with lo < hi; else ValueError naming the entry."""
+    try:
+        lo, hi = (float(v) for v in pair)
+    except (TypeError, ValueError):
+        raise ValueError(f"--bounds: {name}: expected a pair of numbers (LO, HI), got {pair!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"--bounds: {name}: bounds must be finite, got {lo:g}:{hi:g}")
+    if not lo < hi:
+        raise ValueError(f"--bounds: {name}: lower bound must be < upper bound, got {lo:g}:{hi:g}")
+    return lo, hi
 
 
 def _leaf(params, fam: str):
@@ -185,15 +222,12 @@ class ParamSpace:
         fams = {}
         for j, e in enumerate(self.entries):
             fams.setdefault(e.family, []).append((e.index, j))
-        p = base
         new = {}
         for fam, items in fams.items():
             cur = jnp.asarray(_leaf(base, fam), dtype=v.dtype)
             for idx, j in items:
                 cur = cur.at[idx].set(v[j]) if idx else v[j]
             new[fam] = cur
-        if self.controller == "pid":
-            return p._replace(**new)
         if "phiinf" in new:  # funnel tie: φ0_i follows φ∞_i where φ0_i itself is not tuned
             tuned_phi0 = {e.index for e in self.entries if e.family == "phi0"}
             ratio = jnp.asarray(base.phi0) / jnp.asarray(base.phiinf)
@@ -210,29 +244,30 @@ class ParamSpace:
             esn_kw["leak"] = new.pop("esn_leak")
         if esn_kw:
             new["esn"] = base.esn._replace(**esn_kw)
-        return p._replace(**new)
+        return base._replace(**new)
 
     def describe(self, u) -> dict:
         return {n: float(v) for n, v in zip(self.names, np.asarray(self.decode(u)))}
 
 
-def make_space(controller: str, params: str | Sequence[str] | None = None, bounds: dict | None = None,
-               defaults_around=None) -> ParamSpace:
+def make_space(controller: str, params: str | Sequence[str] | None = None,
+               bounds: dict | None = None) -> ParamSpace:
     """Parse a parameter subset ('k,lam,phiinf2') and bounds into a ParamSpace.
 
     Bounds given for a family apply to all its entries; bounds for a single entry ('k3')
     override the family's. Unnamed bounds default to the wide absolute ranges of FAMILIES.
+    Every bound given must be a finite, non-empty range lo < hi (checked here, whichever
+    way the bounds came), lo > 0 for positive entries and inside (0, 1) for m.
     """
-    if controller not in ("anfc", "anc", "pid"):
-        raise ValueError(f"--controller must be one of ['anc', 'anfc', 'pid'], got {controller!r}")
+    controllers.check(controller, "--controller")
     if params is None:
-        params = DEFAULT_PARAMS[controller]
+        params = DEFAULT_PARAMS.get(controller, ",".join(_names_for(controller)))
     tokens = [t.strip() for t in (params.split(",") if isinstance(params, str) else params)]
     tokens = [t for t in tokens if t]
     if not tokens:
         raise ValueError(f"--params: the subset of tuned parameters is empty; name at least one of "
                          f"{_names_for(controller)}")
-    bounds = dict(bounds or {})
+    bounds = {k: check_bounds(k, v) for k, v in dict(bounds or {}).items()}
     entries, seen = [], set()
     used_bounds = set()
     for tok in tokens:
