@@ -2,7 +2,7 @@
 
 Violations are counted against F1 = the user's specification and, for a controller with
 funnels of its own (ANFC), F2..F4 = its own (tuned) ones (``eval_spec``). A diverged run
-counts every sample from its divergence on as a violation (``summarise``).
+counts every sample from its divergence on as a violation (``score_batch``).
 """
 from __future__ import annotations
 
@@ -27,10 +27,12 @@ def eval_spec(controller: str, params, spec: FunnelParams) -> FunnelParams:
     return FunnelParams(*own)
 
 
-def summarise(metrics: dict, horizon: float) -> dict:
+def score_batch(metrics: dict, horizon: float) -> dict:
     """Held-out scores from a batch of rollout metrics (leading axis = run); horizon in s.
 
-    violation_rate is the share of samples (over all runs) with |e1| >= F1.
+    violation_rate is the share of *samples* (over all runs) with |e1| >= F1 (compare's
+    summary uses the same key for a share of runs; history.json keeps this meaning).
+    Named apart from ``experiments.compare.summarize``, which summarises CSV rows.
     """
     m = {k: np.asarray(v) for k, v in metrics.items()}
     div = m["diverged"].astype(bool)
@@ -62,7 +64,7 @@ def holdout(controller: str, params, sim_cfg, plants, refs, spec: FunnelParams, 
     cfg = sim_cfg.replace(horizon=float(horizon), record=False, remat=False)
     res = rollout.batch_rollout(controller, cfg, params, plants, refs, eval_spec(controller, params, spec),
                                 axes=(None, 0, 0, None))
-    return summarise(res.metrics, float(horizon))
+    return score_batch(res.metrics, float(horizon))
 
 
 def paper_cases(controller: str, params, sim_cfg, plant, spec: FunnelParams, ramp: float) -> dict:
@@ -72,7 +74,7 @@ def paper_cases(controller: str, params, sim_cfg, plant, spec: FunnelParams, ram
     out = {}
     for case in references.PAPER_CASES:
         res = rollout.rollout(controller, params, plant, references.paper_case(case, ramp=ramp), spec, cfg)
-        m = summarise(jax.tree_util.tree_map(lambda x: np.asarray(x)[None], res.metrics), cfg.horizon)
+        m = score_batch(jax.tree_util.tree_map(lambda x: np.asarray(x)[None], res.metrics), cfg.horizon)
         rec = res.record
         out[case] = {"metrics": m, "t": np.asarray(rec.t), "e": np.asarray(rec.e), "F": np.asarray(rec.F),
                      "diverged": bool(res.diverged)}
