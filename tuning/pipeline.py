@@ -211,8 +211,7 @@ def local_stage(job: Job, start: Start, state: dict, stop_after: Optional[int], 
 class Tuned:
     """The tuned controller and its scores."""
 
-    preset: presets.Preset
-    params: Any
+    preset: presets.Preset  # the tuned preset (tuned.toml)
     holdout: dict  # {"before": scores, "after": scores}
     cases: dict  # {"before": paper_cases, "after": paper_cases}
     holdout_set: tuple  # (plants, refs)
@@ -235,7 +234,7 @@ def evaluate_stage(job: Job, start: Start, state: dict) -> Tuned:
     job.log(f"held-out ({c.holdout} runs, {c.holdout_horizon:g} s): violation rate {b['violation_rate']:.4f} -> "
             f"{a['violation_rate']:.4f}, max|e1| after transient {b['max_abs_e1_after']} -> "
             f"{a['max_abs_e1_after']}, diverged {b['n_diverged']} -> {a['n_diverged']}")
-    return Tuned(tp, tp.params(ctrl), ev, cases, h_set)
+    return Tuned(tp, ev, cases, h_set)
 
 
 def report(job: Job, start: Start, state: dict, rollouts: int, tuned: Tuned) -> dict:
