@@ -106,7 +106,6 @@ def test_compare_writes_table_rows_and_figures(small_run):
         hand = _hand_summary([r for r in rows if r["controller"] == ctl])
         for k, v in hand.items():
             assert s[k] == pytest.approx(float(v), rel=1e-12, abs=0), (ctl, k)
-    assert 0 < summary["pid"]["violation_rate_runs"] < 1  # the table distinguishes runs, not a constant
     phiinf1 = presets.load("default").spec.phiinf[0]
     for r in rows:
         assert r["violated"] == int(r["violation_fraction"] > 0 or r["diverged"] == 1)

@@ -197,7 +197,8 @@ def test_straight_through_quantiser_and_gradient_of_a_quantised_run(default):
     # straight-through = the gradient of the loop with exact angles, taken along the quantised
     # path. Where that path stays close to the exact one (PID with observer speeds: no chatter)
     # the two gradients agree closely, but not exactly (the rounding errors are in the path)
-    pid_gains = lambda P, s: P._replace(kp=P.kp * s[0], ki=P.ki * s[1], kd=P.kd * s[2])
+    # the printed PID (no feed-forward): its integral term matters within 0.5 s
+    pid_gains = lambda P, s: P._replace(kp=P.kp * s[0], ki=P.ki * s[1], kd=P.kd * s[2], kv=0.0, ka=0.0)
     obs = dict(speed="observer", observer_bw=500.0, delay=1)
     gq = grad_of("pid", _spec(**enc, **obs), 0.5, pid_gains)
     g0 = grad_of("pid", _spec(**obs), 0.5, pid_gains)

@@ -41,12 +41,10 @@ class HeldOut:
 def loop_config(preset, sim):
     """The SimConfig of every closed loop the study runs, training and held-out alike.
 
-    SENSOR — the single place where the preset's sensor enters the study: once the sensor
-    layer lands (a ``[sensor]`` table, ``preset.sensor``), return ``sim`` with the preset's
-    sensor here (or, if the sensor travels as a pytree argument, attach it here and pass it
-    on in ``study_tune.objective`` and ``make_study``). Today the loop is ideal.
+    The sensor's structure is already in ``sim.sensor`` (derived from the preset's [sensor]
+    table); its numbers travel as a pytree (``make_study`` here, ``study_tune.objective``).
     """
-    return sim
+    return sim.replace(sensor=preset.sim.sensor)
 
 
 def sim_configs(base, tuned: dict, ho: HeldOut) -> dict:
@@ -69,14 +67,7 @@ def cases(base, ho: HeldOut, idx):
 def make_study(base, tuned: dict, ho: HeldOut) -> batch.Study:
     """The batch-engine study of the tuned presets (violations against the study's F1)."""
     sims = sim_configs(base, tuned, ho)
-    memo = {}
-
-    def cached(idx):
-        key = (int(idx[0]), len(idx))
-        if key not in memo:
-            memo.clear()
-            memo[key] = cases(base, ho, idx)
-        return memo[key]
+    cached = batch.chunk_cache(lambda idx: cases(base, ho, idx))
 
     def inputs(ctl, idx):
         refs, plants, _ = cached(idx)
@@ -84,8 +75,9 @@ def make_study(base, tuned: dict, ho: HeldOut) -> batch.Study:
 
     own = [c for c in tuned if controllers.get(c).own_funnel]
     spec = tuned[own[0]].spec if own else base.spec  # F1 of the base (untouched); ANFC's tuned F2..F4
+    sensor = None if base.sim.sensor.ideal else base.sensor_params()  # the same sensor for every controller
     return batch.Study(n_cases=ho.n, controllers=tuple(tuned), cfgs=sims, spec=spec, inputs=inputs,
-                       meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS)
+                       meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS, sensor=sensor)
 
 
 def config_dict(base, tuned: dict, ho: HeldOut, dtype: str) -> dict:

@@ -44,11 +44,10 @@ def _summary(m: dict, controller: str, transient: float) -> dict:
         "iae_e1": m["iae_e1"],
         "iae_e1_after": m["iae_e1_after"],
         "tv_u": m["tv_u"],
+        "rms_du": m["rms_du"],
+        "saturated_share": m["saturated_share"],
         "t_diverged": m["t_diverged"],
     }
-    if m["diverged"] and m["t_diverged"] is not None and m["t_diverged"] <= transient:
-        # no live sample after the transient: statistics there are undefined, not 0
-        out[f"max_abs_e1_after_{transient:g}s"] = out["iae_e1_after"] = None
     if controllers.get(controller).own_funnel:
         out["violation_fraction_per_surface"] = m["violation_fraction_per_surface"]
         out["max_violation_depth_per_surface"] = m["max_violation_depth_per_surface"]
@@ -73,14 +72,15 @@ def metrics_markdown(table: dict, preset: presets.Preset) -> str:
              f"F1 = {preset.anfc.phi0[0]:g}·exp(−{preset.anfc.a[0]:g}t) + {preset.anfc.phiinf[0]:g} rad "
              "(the ANFC tracking funnel, applied to every controller).", "",
              f"| case | controller | max\\|e1\\| after {tr:g} s [rad] | RMS e1 [rad] | share \\|e1\\| ≥ F1 | "
-             "max depth [rad] | peak \\|u\\| [N·m] | diverged |",
-             "|---|---|---|---|---|---|---|---|"]
+             "max depth [rad] | peak \\|u\\| [N·m] | TV(u) [N·m] | RMS Δu [N·m] | share saturated | diverged |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for case, rows in table.items():
         for c, m in rows.items():
             div = _fmt(m["diverged"]) + (f" (t = {m['t_diverged']:.3g} s)" if m["diverged"] else "")
             lines.append(f"| {case} | {c.upper()} | {_fmt(m[key])} | {_fmt(m['rms_e1'])} | "
                          f"{_fmt(m['violation_fraction'])} | {_fmt(m['max_violation_depth'])} | "
-                         f"{_fmt(m['peak_abs_u'])} | {div} |")
+                         f"{_fmt(m['peak_abs_u'])} | {_fmt(m['tv_u'])} | {_fmt(m['rms_du'])} | "
+                         f"{_fmt(m['saturated_share'])} | {div} |")
     anfc_rows = [(case, rows["anfc"]) for case, rows in table.items() if "anfc" in rows]
     if anfc_rows:
         lines += ["", "ANFC share of samples outside each funnel F1..F4: "
@@ -94,7 +94,8 @@ def _run_one(preset: presets.Preset, controller: str, ref, x0=None):
     params = preset.params(controller)
     if controllers.get(controller).own_funnel:  # x0 and the reference must start inside its funnels
         check_initial_errors(params, ref, preset.sim, x0)
-    return rollout(controller, params, preset.plant, ref, preset.spec, preset.sim, x0=x0)
+    return rollout(controller, params, preset.plant, ref, preset.spec, preset.sim, x0=x0,
+                   sensor=preset.sensor_params())
 
 
 def cmd_reproduce(args) -> int:
@@ -150,7 +151,8 @@ def cmd_simulate(args) -> int:
     res = _run_one(preset, controller, ref, None if spec.x0 is None else np.asarray(spec.x0, float))
     r = res.record
     io.write_npz(os.path.join(out, "trajectory.npz"), t=r.t, x=r.x, x_d=r.x_d, xd_dot=r.xd_dot, u=r.u,
-                 u_cmd=r.u_cmd, e=r.e, F=r.F, viol=r.viol, wnorm=r.wnorm, diverged=r.diverged)
+                 u_cmd=r.u_cmd, e=r.e, F=r.F, viol=r.viol, wnorm=r.wnorm, diverged=r.diverged,
+                 x_meas=r.measured)
     m = _summary(metrics.to_python(res.metrics), controller, preset.sim.transient)
     io.write_json(os.path.join(out, "metrics.json"), m)
     io.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))

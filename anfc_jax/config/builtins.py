@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from ..sim.params import GAIN_FORMS, ModelParams, PIDParams, PlantParams, SimConfig
-from .presets import DSCSpec, ESNSpec, Preset
+from .presets import DSCSpec, ESNSpec, Preset, SensorSpec
 
 _PAPER_LAM = ((1.5, 12.0, 15.0, 8.0),) * 4
 _PHI_INF = (0.028, 2.0, 0.2, 20.0)
@@ -81,4 +81,26 @@ def _default() -> Preset:
     )
 
 
-BUILTIN = {"default": _default, "paper": _paper}
+# Gains found for the realistic sensor (benchmarks/realistic_search.py, docs/sensors.md): stage
+# bandwidths ω = (16, 10, 135, 85) (k_i = 3·ω_i·φ∞_i) and stage 2's CTD 1.1× faster. With the
+# default gains the backward-difference or 1 ms-filtered speeds make ANFC chatter between the
+# torque limits (TV(u) ≈ 2e5 N·m over 20 s against ≈ 300 with exact states).
+_REAL_OMEGA = (16.0, 10.0, 135.0, 85.0)
+_REAL_LAM = ((15.0, 120.0, 1500.0, 800.0), (16.5, 132.0, 1815.0, 968.0), (15.0, 120.0, 1500.0, 800.0),
+             (15.0, 120.0, 1500.0, 800.0))
+
+
+def _realistic() -> Preset:
+    base = _default()
+    anfc = dataclasses.replace(base.anfc, k=tuple(3.0 * w * p for w, p in zip(_REAL_OMEGA, _PHI_INF)),
+                               lam=_REAL_LAM)
+    return base.replace(
+        name="realistic",
+        description="default with the sensors of a real servo: 64000-count encoders on both shafts, "
+                    "alpha-beta speed observers (320 rad/s), one sample of computation delay; gains retuned",
+        anfc=anfc, anc=matched_anc(anfc, "derived"),
+        sensor=SensorSpec(encoder_counts_load=64000, encoder_counts_motor=64000, speed="observer",
+                          observer_bw=320.0, delay=1))
+
+
+BUILTIN = {"default": _default, "paper": _paper, "realistic": _realistic}

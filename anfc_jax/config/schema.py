@@ -57,6 +57,7 @@ RULES: dict = {
         "record": flag(stored=False),
         "remat": flag(stored=False),
         "unroll": integer(">= 1", stored=False),
+        "sensor": flag(stored=False, doc="derived from the [sensor] table (Preset.__post_init__)"),
     },
     PlantParams: {
         **{f: number("> 0", u) for f, u in (("J_m", "kg·m²"), ("J_l", "kg·m²"), ("k", "N·m/rad"),

@@ -11,6 +11,7 @@ import dataclasses
 
 import numpy as np
 
+from ..sim import sensor as sensor_mod
 from ..sim import controllers
 from ..sim.params import FunnelParams, ModelParams, PIDParams, PlantParams, SimConfig
 
@@ -73,6 +74,17 @@ class Preset:
     model: ModelParams
     ramp: float = 1.0  # s, reference ramp-in (0 = raw references); written in [sim]
     sensor: SensorSpec = SensorSpec()
+
+    def __post_init__(self):
+        # the static part of the sensor (quantisers on/off, speed estimate, delay) is structure of
+        # the compiled loop: it lives in sim.sensor, always derived from the [sensor] table
+        scfg = sensor_mod.from_spec(self.sensor)[0]
+        if getattr(self.sim, "sensor", None) != scfg:
+            object.__setattr__(self, "sim", self.sim.replace(sensor=scfg))
+
+    def sensor_params(self):
+        """The numbers of the sensor (``sim.sensor.SensorParams``; per-run seeds are set by batches)."""
+        return sensor_mod.from_spec(self.sensor)[1]
 
     def params(self, controller: str):
         """The parameter pytree of a registered controller."""

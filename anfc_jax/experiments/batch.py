@@ -20,7 +20,7 @@ import numpy as np
 
 from . import storage
 from .engine import (DEFAULT_MAX_CHUNK, LANES, Study, auto_chunk, chunk_cache, evaluate, n_devices,  # noqa: F401
-                     record_runs, stack, tile)
+                     record_runs, run_sensors, stack, tile)
 from .storage import METRIC_COLUMNS, fingerprint, merge, metric_rows, prepare, read_csv, rows_to_csv  # noqa: F401
 
 
@@ -52,7 +52,8 @@ def run_study(study: Study, out: str, chunk: int, progress: bool = True,
         rows = []
         for ctl in study.controllers:
             params, plant, ref = study.inputs(ctl, idx)
-            m = evaluate(ctl, study.cfgs[ctl], params, plant, ref, study.spec, pad_to=chunk)
+            m = evaluate(ctl, study.cfgs[ctl], params, plant, ref, study.spec, pad_to=chunk,
+                         sensor=study.sensors(idx))
             rows.extend({"controller": ctl, **md, **mr} for md, mr in zip(meta, metric_rows(m, phiinf1)))
             bar.update(len(idx))
         if writer:

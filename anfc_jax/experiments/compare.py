@@ -59,6 +59,12 @@ class Resolved:
     def base_plant(self):
         return self.loaded["anfc"].plant
 
+    @property
+    def sensor(self):
+        """The ANFC preset's sensor numbers, used by every controller (None when ideal)."""
+        a = self.loaded["anfc"]
+        return None if a.sim.sensor.ideal else a.sensor_params()
+
 
 def resolve(c: CompareConfig) -> Resolved:
     """Validate everything and load the presets (ValueError with a message on bad input)."""
@@ -132,7 +138,8 @@ def study(r: Resolved) -> batch.Study:
         return batch.tile(r.loaded[ctl].params(ctl), len(idx)), plants, refs
 
     return batch.Study(n_cases=r.cfg.n, controllers=CONTROLLERS, cfgs=r.sims, spec=r.spec,
-                       inputs=inputs, meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS)
+                       inputs=inputs, meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS,
+                       sensor=r.sensor)
 
 
 # ------------------------------------------------------------------------------ tables
@@ -223,7 +230,7 @@ def _worst_traces(r: Resolved, rows: Sequence[dict], worst_k: int) -> dict:
             continue
         refs, plants, meta = case_inputs(r, np.array(cases))
         rec = batch.record_runs(ctl, r.sims[ctl], batch.tile(r.loaded[ctl].params(ctl), len(cases)),
-                                plants, refs, r.spec)
+                                plants, refs, r.spec, sensor=batch.run_sensors(r.sensor, cases))
         info = {row["case"]: row for row in rows if row["controller"] == ctl}
         traces[ctl] = [(meta[j], info[cases[j]], rec.t[j], rec.e[j, :, 0], rec.F[j, :, 0])
                        for j in range(len(cases))]

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +24,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..sim.params import FunnelParams, SimConfig
+from ..sim import sensor as sensor_mod
 from ..sim.rollout import rollout
 
 DEFAULT_MAX_CHUNK = 512
@@ -43,6 +44,23 @@ class Study:
     inputs: Callable
     meta: Callable
     meta_columns: tuple
+    sensor: Any = None  # SensorParams of every controller's sim.sensor (None: ideal sensors)
+    noise_index: Optional[Callable] = None  # case indices -> run indices of the noise seeds (default: same)
+
+    def sensors(self, idx):
+        """Stacked SensorParams of cases ``idx`` (per-run noise seeds), or None."""
+        return run_sensors(self.sensor, idx if self.noise_index is None else self.noise_index(idx))
+
+
+def run_sensors(sensor, runs):
+    """``sensor`` (SensorParams or None) stacked for runs ``runs`` with their own noise seeds, a
+    pure function of (sensor.seed, run index): chunking, sharding and resuming do not change a
+    run's noise, and every controller sees the same noise on the same case."""
+    if sensor is None:
+        return None
+    runs = np.asarray(runs)
+    seeds = np.asarray(sensor_mod.run_seeds(int(sensor.seed), runs))
+    return tile(sensor, len(runs))._replace(seed=seeds)
 
 
 def n_devices() -> int:
@@ -56,16 +74,23 @@ def _mesh(n_dev: int) -> Mesh:
 
 @functools.lru_cache(maxsize=64)
 def sharded_metrics_fn(controller: str, cfg: SimConfig, n_dev: int):
-    """(jitted vmapped metrics function, batch sharding, replicated sharding)."""
+    """(jitted vmapped metrics function, batch sharding, replicated sharding). With a non-ideal
+    ``cfg.sensor`` the function takes a sixth argument, the stacked SensorParams."""
     mesh = _mesh(n_dev)
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     repl = NamedSharding(mesh, PartitionSpec())
+    if cfg.sensor.ideal:
+        def one(params, plant, ref, spec, x0):
+            return rollout(controller, params, plant, ref, spec, cfg, x0, jit=False).metrics
 
-    def one(params, plant, ref, spec, x0):
-        return rollout(controller, params, plant, ref, spec, cfg, x0, jit=False).metrics
+        f = jax.vmap(one, in_axes=(0, 0, 0, None, None))
+        return jax.jit(f, in_shardings=(shard, shard, shard, repl, repl), out_shardings=shard), shard, repl
 
-    f = jax.vmap(one, in_axes=(0, 0, 0, None, None))
-    return jax.jit(f, in_shardings=(shard, shard, shard, repl, repl), out_shardings=shard), shard, repl
+    def one_s(params, plant, ref, spec, x0, sensor):
+        return rollout(controller, params, plant, ref, spec, cfg, x0, jit=False, sensor=sensor).metrics
+
+    f = jax.vmap(one_s, in_axes=(0, 0, 0, None, None, 0))
+    return jax.jit(f, in_shardings=(shard, shard, shard, repl, repl, shard), out_shardings=shard), shard, repl
 
 
 def _place(tree, sharding):
@@ -73,7 +98,8 @@ def _place(tree, sharding):
     dtype = jnp.result_type(float)
 
     def put(x):
-        x = np.asarray(x, dtype=dtype)
+        x = np.asarray(x)
+        x = x if np.issubdtype(x.dtype, np.integer) else x.astype(dtype)  # noise seeds stay integers
         return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
     return jax.tree_util.tree_map(put, tree)
 
@@ -96,7 +122,7 @@ def _pad_rows(tree, size: int):
 
 
 def evaluate(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelParams,
-             pad_to: Optional[int] = None, n_dev: Optional[int] = None) -> dict:
+             pad_to: Optional[int] = None, n_dev: Optional[int] = None, sensor=None) -> dict:
     """Metrics (host numpy arrays, leading axis B) of B runs, sharded over ``n_dev`` devices.
 
     params, plant and ref are stacked along axis 0. The batch is padded to ``pad_to`` (and to
@@ -109,10 +135,13 @@ def evaluate(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelPa
     # so a run's numbers do not depend on the device count (bitwise, checked in the tests)
     size = -(-size // (n_dev * LANES)) * n_dev * LANES
     fn, shard, repl = sharded_metrics_fn(controller, cfg.replace(record=False), n_dev)
-    args = _place(_pad_rows((params, plant, ref), size), shard)
+    if not cfg.sensor.ideal and sensor is None:
+        raise ValueError("evaluate: the sim's sensor is not ideal; pass the stacked SensorParams")
+    batched = (params, plant, ref) if cfg.sensor.ideal else (params, plant, ref, sensor)
+    args = _place(_pad_rows(batched, size), shard)
     spec_g = _place(spec, repl)
     x0 = _place(np.zeros(4), repl)
-    out = fn(*args, spec_g, x0)
+    out = fn(*args[:3], spec_g, x0, *args[3:])
     return {k: _to_host(v)[:B] for k, v in out.items()}
 
 
@@ -153,8 +182,9 @@ def chunk_cache(make: Callable) -> Callable:
     return cached
 
 
-def record_runs(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelParams):
+def record_runs(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelParams, sensor=None):
     """Full trajectories (``Record``, leading batch axis) of a few runs, for figures."""
-    def one(p, pl, r):
-        return rollout(controller, p, pl, r, spec, cfg.replace(record=True), None, jit=False).record
-    return jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(one))(params, plant, ref))
+    def one(p, pl, r, s):
+        return rollout(controller, p, pl, r, spec, cfg.replace(record=True), None, jit=False, sensor=s).record
+    rec = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None if sensor is None else 0)))(params, plant, ref, sensor)
+    return jax.tree_util.tree_map(np.asarray, rec)

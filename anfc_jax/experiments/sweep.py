@@ -37,6 +37,12 @@ class Resolved:
         return len(self.points) * self.sw.n_refs
 
     @property
+    def sensor(self):
+        """The base ANFC preset's sensor numbers, used by every controller (None when ideal)."""
+        a = self.base["anfc"]
+        return None if a.sim.sensor.ideal else a.sensor_params()
+
+    @property
     def spec(self):
         return self.base["anfc"].spec
 
@@ -89,7 +95,8 @@ def study(r: Resolved) -> batch.Study:
         return batch.stack([r.point_presets[p_i][ctl].params(ctl) for p_i in pt]), plants, refs
 
     return batch.Study(n_cases=r.n_cases, controllers=sw.controllers, cfgs=r.sims, spec=r.spec,
-                       inputs=inputs, meta=lambda idx: cached(idx)[2], meta_columns=_meta_columns(sw))
+                       inputs=inputs, meta=lambda idx: cached(idx)[2], meta_columns=_meta_columns(sw),
+                       sensor=r.sensor, noise_index=lambda idx: np.asarray(idx) % sw.n_refs)
 
 
 # ------------------------------------------------------------------------------ outputs

@@ -155,7 +155,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
                         plant_mod.disturbances(t_next, h, cfg.substeps, plant), sens_next)
         # a frozen (diverged) loop reports its last good values, never NaN or inf
         fin = lambda v: jnp.where(jnp.isfinite(v), v, 0.0)
-        return nxt, StepOut(t, x, xd, xd_dot, fin(u), fin(u_cmd), fin(e), info.wnorm, div, div_new,
+        return nxt, StepOut(t, x, xd, xd_dot, fin(u), fin(u_cmd), fin(e), fin(info.wnorm), div, div_new,
                             None if xm is None else fin(xm))
 
     return carry0, step
@@ -170,7 +170,8 @@ def _scan_rollout(controller, cfg: SimConfig, params, plant: PlantParams, ref,
         lc, o = step(params, lc, k)
         F = funnel.boundary(o.t, spec.phi0, spec.phiinf, spec.a).F
         viol, depth = funnel.violation(o.e, F)
-        acc = metrics.acc_update(acc, o.t, o.t >= cfg.transient, o.e, viol, depth, o.u, o.div_new, cfg.h)
+        acc = metrics.acc_update(acc, o.t, o.t >= cfg.transient, o.e, viol, depth, o.u, o.div_new, cfg.h,
+                                  plant.u_max)
         rec = Record(o.t, o.x, o.xd, o.xd_dot, o.u, o.u_cmd, o.e, F, viol, o.wnorm, o.div,
                      o.x_meas) if cfg.record else None
         return (lc, acc), rec
