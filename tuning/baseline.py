@@ -23,7 +23,8 @@ def run(job, start, state: dict, holdout_set: tuple) -> dict:
     presets.save(bp, os.path.join(job.out, "baseline_cmaes.toml"))
     res = {"optimizer": "cmaes", "generations": gens, "popsize": c.popsize, "rollouts": gens * c.popsize * c.batch,
            "best_train_loss": b["loss"], "history": b["history"],
-           "holdout": evaluate.holdout(ctrl, bp.params(ctrl), bp.sim, *holdout_set, pre.spec, c.holdout_horizon)}
+           "holdout": evaluate.holdout(ctrl, bp.params(ctrl), bp.sim, *holdout_set, pre.spec, c.holdout_horizon,
+                                       sensor=pre.sensor_params())}
     job.log(f"CMA-ES baseline at {res['rollouts']} rollouts: train loss {b['loss']:.4g} (local stage "
             f"{state['best_loss']:.4g}); held-out violation rate {res['holdout']['violation_rate']:.4f}, "
             f"max|e1| {res['holdout']['max_abs_e1_after']}")

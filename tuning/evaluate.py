@@ -11,9 +11,12 @@ import dataclasses
 import jax
 import numpy as np
 
+from anfc_jax.experiments.engine import run_sensors
 from anfc_jax.config import presets
 from anfc_jax.sim import controllers, references, rollout
 from anfc_jax.sim.params import FunnelParams
+
+from .problem import HOLDOUT_NOISE
 
 
 def eval_spec(controller: str, params, spec: FunnelParams) -> FunnelParams:
@@ -59,21 +62,26 @@ def score_batch(metrics: dict, horizon: float) -> dict:
     }
 
 
-def holdout(controller: str, params, sim_cfg, plants, refs, spec: FunnelParams, horizon: float) -> dict:
-    """Scores of one parameter set on a stacked batch of (plant, reference) pairs."""
+def holdout(controller: str, params, sim_cfg, plants, refs, spec: FunnelParams, horizon: float,
+            sensor=None) -> dict:
+    """Scores of one parameter set on a stacked batch of (plant, reference) pairs; ``sensor``: the
+    preset's SensorParams for a non-ideal ``sim_cfg.sensor`` (each run gets its own noise seed)."""
     cfg = sim_cfg.replace(horizon=float(horizon), record=False, remat=False)
+    n = len(jax.tree_util.tree_leaves(refs)[0])
+    sens = None if cfg.sensor.ideal else run_sensors(sensor, HOLDOUT_NOISE + np.arange(n))
     res = rollout.batch_rollout(controller, cfg, params, plants, refs, eval_spec(controller, params, spec),
-                                axes=(None, 0, 0, None))
+                                axes=(None, 0, 0, None, 0), sensor=sens)
     return score_batch(res.metrics, float(horizon))
 
 
-def paper_cases(controller: str, params, sim_cfg, plant, spec: FunnelParams, ramp: float) -> dict:
+def paper_cases(controller: str, params, sim_cfg, plant, spec: FunnelParams, ramp: float, sensor=None) -> dict:
     """Records and scores of the paper's two cases on the nominal plant (sim_cfg's horizon)."""
     cfg = sim_cfg.replace(record=True, remat=False)
     spec = eval_spec(controller, params, spec)
     out = {}
     for case in references.PAPER_CASES:
-        res = rollout.rollout(controller, params, plant, references.paper_case(case, ramp=ramp), spec, cfg)
+        res = rollout.rollout(controller, params, plant, references.paper_case(case, ramp=ramp), spec, cfg,
+                              sensor=sensor)
         m = score_batch(jax.tree_util.tree_map(lambda x: np.asarray(x)[None], res.metrics), cfg.horizon)
         rec = res.record
         out[case] = {"metrics": m, "t": np.asarray(rec.t), "e": np.asarray(rec.e), "F": np.asarray(rec.F),

@@ -228,8 +228,11 @@ def evaluate_stage(job: Job, start: Start, state: dict) -> Tuned:
     presets.save(tp, os.path.join(job.out, "tuned.toml"))
     h_set = problem.holdout_set(pre, c.holdout, c.perturb, c.seed, c.holdout_horizon)
     pairs = {"before": (pre.params(ctrl), pre.sim), "after": (tp.params(ctrl), tp.sim)}
-    ev = {k: evaluate.holdout(ctrl, p, sim, *h_set, pre.spec, c.holdout_horizon) for k, (p, sim) in pairs.items()}
-    cases = {k: evaluate.paper_cases(ctrl, p, sim, pre.plant, pre.spec, pre.ramp) for k, (p, sim) in pairs.items()}
+    sens = pre.sensor_params()
+    ev = {k: evaluate.holdout(ctrl, p, sim, *h_set, pre.spec, c.holdout_horizon, sensor=sens)
+          for k, (p, sim) in pairs.items()}
+    cases = {k: evaluate.paper_cases(ctrl, p, sim, pre.plant, pre.spec, pre.ramp, sensor=sens)
+             for k, (p, sim) in pairs.items()}
     b, a = ev["before"], ev["after"]
     job.log(f"held-out ({c.holdout} runs, {c.holdout_horizon:g} s): violation rate {b['violation_rate']:.4f} -> "
             f"{a['violation_rate']:.4f}, max|e1| after transient {b['max_abs_e1_after']} -> "

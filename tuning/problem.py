@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anfc_jax.experiments.engine import run_sensors
 from anfc_jax.experiments import families, plant_draws
 from anfc_jax.sim import controllers, references
 from anfc_jax.sim.params import FunnelParams, SimConfig
@@ -92,7 +93,7 @@ def width_mask(space: ParamSpace) -> np.ndarray:
     return m
 
 
-def objective_loss(st: Static, u, base, plants, refs, spec, phiinf_start):
+def objective_loss(st: Static, u, base, plants, refs, spec, phiinf_start, sensors=None):
     """(loss, parts) of u over a batch of (plant, ref) pairs.
 
     loss = aggregate_b(Σ weighted parts of run b) + width·Σ_tuned max(log(φ∞_i/φ∞_i,start), 0)².
@@ -104,7 +105,8 @@ def objective_loss(st: Static, u, base, plants, refs, spec, phiinf_start):
     x0 = jnp.zeros((4,), dtype)
     own = controllers.get(space.controller).own_funnel
     f = functools.partial(sim.loss_rollout, space.controller, st.cfg, st.lc, own, st.segment, st.truncate)
-    acc = jax.vmap(f, in_axes=(None, 0, 0, None, None, None))(p, plants, refs, spec, phiinf_start[0], x0)
+    axes = (None, 0, 0, None, None, None, None if sensors is None else 0)  # sensors: per-run noise seeds
+    acc = jax.vmap(f, in_axes=axes)(p, plants, refs, spec, phiinf_start[0], x0, sensors)
     parts = loss_mod.finish(acc, st.lc)
     per_run = sum(parts.values())
     total = loss_mod.aggregate(per_run, st.lc)
@@ -140,9 +142,10 @@ class Objective:
     refs: Any
     spec: FunnelParams
     phiinf_start: np.ndarray  # (4,) φ∞ of the start point (normalisation, width penalty)
+    sensors: Any = None  # stacked SensorParams of the batch (own noise seed per run), None if ideal
 
     def _args(self):
-        return (self.base, self.plants, self.refs, self.spec, jnp.asarray(self.phiinf_start))
+        return (self.base, self.plants, self.refs, self.spec, jnp.asarray(self.phiinf_start), self.sensors)
 
     def value_and_grad(self, u):
         return _value_and_grad(self.static, u, *self._args())
@@ -168,4 +171,15 @@ def make_objective(s, base, gain_form: str, plants, refs, spec: FunnelParams) ->
     cfg = s.preset.sim.replace(horizon=float(c.horizon), gain_form=gain_form, record=False, remat=False)
     seg = int(round(c.truncate / cfg.h)) if c.truncate else c.segment
     st = Static(s.space, cfg, s.lc, seg, bool(c.truncate))
-    return Objective(st, base, plants, refs, spec, start_phiinf(base, spec))
+    return Objective(st, base, plants, refs, spec, start_phiinf(base, spec),
+                     batch_sensors(s.preset, cfg, len(jax.tree_util.tree_leaves(refs)[0])))
+
+
+TRAIN_NOISE, HOLDOUT_NOISE = 0, 1_000_000  # noise seeds: run indices of the training / held-out runs
+
+
+def batch_sensors(preset, cfg, n: int, first: int = TRAIN_NOISE):
+    """Stacked SensorParams of ``n`` runs (noise seeds of runs first..first+n−1), None if ideal."""
+    if cfg.sensor.ideal:
+        return None
+    return run_sensors(preset.sensor_params(), np.arange(first, first + n))

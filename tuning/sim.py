@@ -50,7 +50,7 @@ guard.defvjp(_guard_fwd, _guard_bwd)
 
 
 def loss_rollout(controller: str, cfg: SimConfig, lc: loss_mod.LossConfig, own_funnel: bool,
-                 segment: int, truncate: bool, params, plant, ref, spec, phiinf1, x0) -> loss_mod.Acc:
+                 segment: int, truncate: bool, params, plant, ref, spec, phiinf1, x0, sensor=None) -> loss_mod.Acc:
     """Loss sums of one closed-loop run (vmap over plant/ref for a batch).
 
     own_funnel: the barrier of surfaces 2..4 uses the controller's own (tuned) funnel
@@ -59,13 +59,13 @@ def loss_rollout(controller: str, cfg: SimConfig, lc: loss_mod.LossConfig, own_f
     dtype = jnp.result_type(x0)
     h = cfg.h
     n = cfg.n_steps
-    loop0, step = closed_loop(controller, cfg, params, plant, ref, x0)
+    loop0, step = closed_loop(controller, cfg, params, plant, ref, x0, sensor)
     carry0 = (loop0, loss_mod.acc_init(dtype))
 
     def body(carry, k):
         st, acc = carry
-        xs, cs, p = guard((st.xs, st.cs, params))
-        st, o = step(p, st._replace(xs=xs, cs=cs), k)
+        xs, cs, sens, p = guard((st.xs, st.cs, st.sens, params))
+        st, o = step(p, st._replace(xs=xs, cs=cs, sens=sens), k)
         F_spec = funnel.boundary(o.t, spec.phi0, spec.phiinf, spec.a).F
         F = funnel.boundary(o.t, p.phi0, p.phiinf, p.a).F if own_funnel else F_spec
         acc = loss_mod.acc_update(acc, o.e, F, F_spec[0], o.u, o.div, plant.u_max, phiinf1,
@@ -77,7 +77,8 @@ def loss_rollout(controller: str, cfg: SimConfig, lc: loss_mod.LossConfig, own_f
     def seg_fn(carry, ks):
         if truncate:
             st, acc = carry
-            carry = (st._replace(xs=jax.lax.stop_gradient(st.xs), cs=jax.lax.stop_gradient(st.cs)), acc)
+            carry = (st._replace(xs=jax.lax.stop_gradient(st.xs), cs=jax.lax.stop_gradient(st.cs),
+                                 sens=jax.lax.stop_gradient(st.sens)), acc)
         carry, _ = jax.lax.scan(body_c, carry, ks)
         return carry, None
 

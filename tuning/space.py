@@ -51,6 +51,8 @@ FAMILIES = {
     "kp": (PID_TABLE, (), "log", (1e-3, 1e5), "PID kp (N·m/rad)"),
     "ki": (PID_TABLE, (), "log", (1e-4, 1e5), "PID ki (N·m/(rad·s))"),
     "kd": (PID_TABLE, (), "log", (1e-4, 1e4), "PID kd (N·m·s/rad)"),
+    "kv": (PID_TABLE, (), "log", (1e-4, 1e3), "PID velocity feed-forward kv (N·m·s/rad)"),
+    "ka": (PID_TABLE, (), "log", (1e-5, 1e2), "PID acceleration feed-forward ka (N·m·s²/rad)"),
 }
 
 

@@ -30,7 +30,7 @@ from anfc_jax.sim import controllers
 
 from . import cascade, optimize, problem, study_budget
 from .loss import LossConfig
-from .space import make_space
+from .space import DEFAULT_PARAMS, make_space
 from .study_eval import loop_config
 
 
@@ -75,7 +75,8 @@ def objective(space, preset, params, gain_form, train, horizon: float) -> proble
     cfg = loop_config(preset, preset.sim.replace(horizon=float(horizon), gain_form=gain_form, record=False,
                                                  remat=False))  # SENSOR: see study_eval.loop_config
     st = problem.Static(space, cfg, loss_config(space.controller), 0, False)
-    return problem.Objective(st, params, plants, refs, spec, start_phiinf(params, spec))
+    sensors = problem.batch_sensors(preset, cfg, len(jax.tree_util.tree_leaves(refs)[0]))
+    return problem.Objective(st, params, plants, refs, spec, start_phiinf(params, spec), sensors)
 
 
 def choose_start(space, preset, train, horizon: float, log: Callable) -> tuple:
@@ -182,6 +183,15 @@ def run_cmaes(obj, space, u0, ts: TuneSettings, plan: dict, ctl: str, progress: 
             "seconds": metered.seconds}
 
 
+def study_space(ctl: str, preset):
+    """The tuned entries of a controller: the tuning defaults, and for PID also the velocity and
+    acceleration feed-forward when the start has them (a tuned PID is a real competitor)."""
+    params = DEFAULT_PARAMS.get(ctl)
+    if ctl == "pid" and preset.pid.kv > 0 and preset.pid.ka > 0:
+        params = params + ",kv,ka"
+    return make_space(ctl, params)
+
+
 def prepare_controller(ctl: str, preset, train, horizon: float, ts: TuneSettings, out: str,
                        hook: Callable = lambda stage: None, log: Callable = print) -> dict:
     """Choose the start, measure the costs and plan the budget of one controller (cost.json).
@@ -193,7 +203,7 @@ def prepare_controller(ctl: str, preset, train, horizon: float, ts: TuneSettings
     cost_path = os.path.join(d, "cost.json")
     if os.path.exists(cost_path):
         return _load_json(cost_path)
-    space = make_space(ctl)
+    space = study_space(ctl, preset)
     batch = int(np.shape(train[0].J_m)[0])
     name, base, gf, obj, u0, scores, n_eval = choose_start(space, preset, train, horizon, log)
     m = study_budget.measure(obj, u0, ts.popsize, ts.repeats)
@@ -216,7 +226,7 @@ def tune_controller(ctl: str, preset, train, horizon: float, ts: TuneSettings, o
     res_path = os.path.join(d, "result.json")
     if os.path.exists(res_path):
         return _load_json(res_path)
-    space = make_space(ctl)
+    space = study_space(ctl, preset)
     cost = prepare_controller(ctl, preset, train, horizon, ts, out, hook, log)
     base, gf = {n: (p, g) for n, p, g in candidates(preset, ctl)}[cost["start"]]
     obj = objective(space, preset, base, gf, train, horizon)

@@ -65,7 +65,8 @@ def run(s, tuned_preset: presets.Preset, gain_form: str, plants, refs, holdout_s
             levels.append({"phiinf1": phi, "error": str(exc)})
             break
         cand = _retune(s, base, u, gain_form, plants, refs, spec)
-        ev = evaluate.holdout(ctrl, cand, tuned_preset.sim, *holdout_set, spec, c.holdout_horizon)
+        ev = evaluate.holdout(ctrl, cand, tuned_preset.sim, *holdout_set, spec, c.holdout_horizon,
+                             sensor=tuned_preset.sensor_params())
         ok = ev["violation_rate"] <= MAX_VIOLATION and ev["n_diverged"] == 0
         levels.append({"phiinf1": phi, "violation_rate": ev["violation_rate"], "n_diverged": ev["n_diverged"],
                        "max_abs_e1_after": ev["max_abs_e1_after"], "ok": ok})
