@@ -231,8 +231,15 @@ def test_paper_preset_diverges_with_finite_numbers():
         assert float(res.metrics["max_abs_e1"]) < cfg.div_error
         assert float(res.metrics["violation_fraction"]) >= (cfg.horizon - td) / cfg.horizon
         assert np.all(np.asarray(res.metrics["violation_fraction_per_surface"]) >= (cfg.horizon - td) / cfg.horizon)
-        for leaf in jax.tree_util.tree_leaves((res.record, res.metrics)):
+        for leaf in jax.tree_util.tree_leaves(res.record):
             assert np.all(np.isfinite(np.asarray(leaf, dtype=float)))
+        # statistics after the transient (2 s) are undefined for a run lost before it: NaN, never 0
+        undefined = ("max_abs_e1_after", "rms_e1_after", "iae_e1_after")
+        for k in undefined:
+            assert np.isnan(float(res.metrics[k])), k
+        for k, v in res.metrics.items():
+            if k not in undefined and k != "t_diverged":
+                assert np.all(np.isfinite(np.asarray(v, dtype=float))), k
 
 
 def test_jit_equals_no_jit(default):

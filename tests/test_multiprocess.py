@@ -1,9 +1,11 @@
 """Two real processes on localhost (gloo collectives on CPU): results equal one process."""
+import json
 import os
 import socket
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ARGS = ["compare", "--n", "6", "--chunk", "4", "--horizon", "0.2", "--seed", "2", "--families", "sine,p2p",
@@ -36,8 +38,12 @@ def _two(args, env, timeout=300):
 
 
 def test_two_process_compare_equals_one_process(tmp_path, env):
+    """Byte-identical runs.csv: two processes of one CPU device each against one process with two
+    (virtual) devices, i.e. the same global device count and the same per-device batches. (A
+    different device count may change the last bit where XLA vectorises lanes differently.)"""
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", one], env=env, capture_output=True,
+    env1 = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", one], env=env1, capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     rcs, outs = _two(ARGS + ["--out", two], env)
@@ -58,3 +64,59 @@ def test_bad_process_arguments_exit_2(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err
         assert not out.exists()
+
+
+GRAD_SCRIPT = r"""
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+if len(sys.argv) > 2:  # two processes: process id, port
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(f"127.0.0.1:{sys.argv[3]}", num_processes=2, process_id=int(sys.argv[2]))
+import numpy as np
+from tuning import config, problem
+assert jax.device_count() == int(sys.argv[1]), jax.devices()
+c = config.TuneConfig(preset="default", controller="anfc", params="k,phiinf2", horizon=0.2, batch=4, init="start")
+s = config.validate(c)
+pre = s.preset
+plants, refs = problem.training_set(pre, 4, 0.1, 0, 0.2)
+base = pre.params("anfc")
+obj = problem.make_objective(s, base, pre.sim.gain_form, plants, refs, pre.spec)
+u = s.space.encode(base)
+(L, _), g = obj.value_and_grad(u)
+print(json.dumps({"loss": float(L), "grad": np.asarray(g).tolist(),
+                  "sharded": len(obj.refs.amp.sharding.device_set) if hasattr(obj.refs.amp, "sharding") else 1}))
+"""
+
+
+def test_data_parallel_tuning_gradient_equals_one_device(env):
+    """anfc-tune's batch sharded over two devices: loss and gradient equal one device to 1e-12."""
+    res = {}
+    for n in (1, 2):
+        e = dict(env, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        r = subprocess.run([sys.executable, "-c", GRAD_SCRIPT, str(n)], env=e, capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        res[n] = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res[2]["sharded"] == 2 and res[1]["sharded"] == 1
+    assert abs(res[2]["loss"] - res[1]["loss"]) <= 1e-12 * abs(res[1]["loss"])
+    g1, g2 = (np.asarray(res[n]["grad"]) for n in (1, 2))
+    assert np.max(np.abs(g2 - g1)) <= 1e-12 * np.max(np.abs(g1))
+    assert np.max(np.abs(g1)) > 1e-6
+
+
+def test_two_process_tuning_step_equals_one_process(env):
+    e = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    r = subprocess.run([sys.executable, "-c", GRAD_SCRIPT, "1"], env=e, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    one = json.loads(r.stdout.strip().splitlines()[-1])
+    port = _port()
+    procs = [subprocess.Popen([sys.executable, "-c", GRAD_SCRIPT, "2", str(i), str(port)], env=e,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    for out, _ in outs:
+        two = json.loads(out.strip().splitlines()[-1])
+        assert two["sharded"] == 2
+        assert abs(two["loss"] - one["loss"]) <= 1e-12 * abs(one["loss"])
+        assert np.max(np.abs(np.asarray(two["grad"]) - np.asarray(one["grad"]))) <= 1e-12 * np.max(np.abs(one["grad"]))

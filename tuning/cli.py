@@ -13,13 +13,16 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 
+from anfc_jax import distributed
 from anfc_jax.cli import common as cliutil
 from anfc_jax.sim import controllers
 
 from .config import DEFAULT_LR, TuneConfig
 from .space import DEFAULT_PARAMS
 
+DIST_KEYS = ("coordinator", "num_processes", "process_id", "distributed")  # options of anfc_jax.distributed
 PROG = "anfc-tune"
 
 
@@ -86,19 +89,31 @@ def build_parser() -> argparse.ArgumentParser:
     a("--tighten-steps", type=_int, default=d.tighten_steps)
     a("--no-figures", action="store_true")
     a("--quiet", action="store_true", help="no progress bar")
+    distributed.add_arguments(p)
     return p
 
 
 def _run(argv) -> int:
     args = build_parser().parse_args(argv)
+    distributed.settings(args)  # checks the process arguments before anything starts
     cliutil.enable_x64(args.dtype)
+    distributed.initialize(args)
     from .pipeline import tune
 
-    kw = {k: v for k, v in vars(args).items()
-          if k not in ("out", "resume", "overwrite", "stop_after", "no_figures", "quiet")}
+    skip = ("out", "resume", "overwrite", "stop_after", "no_figures", "quiet", *DIST_KEYS)
+    kw = {k: v for k, v in vars(args).items() if k not in skip}
     c = TuneConfig(figures=not args.no_figures, **kw)
-    tune(c, args.out, resume=args.resume, overwrite=args.overwrite, stop_after=args.stop_after,
-         progress=not args.quiet, log=(lambda *_: None) if args.quiet else print)
+    quiet = args.quiet or not distributed.is_writer()
+    if distributed.is_writer():
+        out = args.out
+    else:  # the other processes compute their shards of every step and write nothing in --out
+        import tempfile
+        out = tempfile.mkdtemp(prefix="anfc-tune-worker-")
+        if args.resume and os.path.exists(os.path.join(args.out, "checkpoint.npz")):
+            import shutil
+            shutil.copy(os.path.join(args.out, "checkpoint.npz"), out)
+    tune(c, out, resume=args.resume, overwrite=args.overwrite, stop_after=args.stop_after,
+         progress=not quiet, log=(lambda *_: None) if quiet else print)
     return 0
 
 

@@ -267,6 +267,11 @@ def tune(c: TuneConfig, out: str, resume: bool = False, overwrite: bool = False,
     """Run (or resume) a tuning job writing into ``out``; returns the history dict."""
     t_wall = time.perf_counter()
     job, restored = open_job(c, out, resume, overwrite, log)
+    with io.OutLock(out, "anfc-tune"):  # one writer per folder (a crashed run's lock is stale)
+        return _tune(job, restored, c, stop_after, progress, log, t_wall)
+
+
+def _tune(job, restored, c: TuneConfig, stop_after, progress, log, t_wall) -> dict:
     if restored is not None:
         start, state = resume_start(job, restored[0]), restored[1]
     else:

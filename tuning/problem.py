@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax.experiments.engine import run_sensors
+from anfc_jax.experiments.engine import place, run_sensors
 from anfc_jax.experiments import families, plant_draws
 from anfc_jax.sim import controllers, references
 from anfc_jax.sim.params import FunnelParams, SimConfig
@@ -144,6 +144,12 @@ class Objective:
     phiinf_start: np.ndarray  # (4,) φ∞ of the start point (normalisation, width penalty)
     sensors: Any = None  # stacked SensorParams of the batch (own noise seed per run), None if ideal
 
+    def __post_init__(self):
+        # data-parallel: the batch of (plant, reference, sensor) is sharded over every device of
+        # every process; XLA partitions the vmapped loss and all-reduces the gradient
+        for name in ("plants", "refs", "sensors"):
+            object.__setattr__(self, name, shard_batch(getattr(self, name)))
+
     def _args(self):
         return (self.base, self.plants, self.refs, self.spec, jnp.asarray(self.phiinf_start), self.sensors)
 
@@ -173,6 +179,18 @@ def make_objective(s, base, gain_form: str, plants, refs, spec: FunnelParams) ->
     st = Static(s.space, cfg, s.lc, seg, bool(c.truncate))
     return Objective(st, base, plants, refs, spec, start_phiinf(base, spec),
                      batch_sensors(s.preset, cfg, len(jax.tree_util.tree_leaves(refs)[0])))
+
+
+def shard_batch(tree):
+    """``tree`` (leading batch axis B) laid out over all devices when B divides evenly, else as
+    it is (one device computes the whole batch; results are the same either way)."""
+    n = jax.device_count()
+    leaves = jax.tree_util.tree_leaves(tree)
+    if n == 1 or not leaves or np.shape(leaves[0])[0] % n:
+        return tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    return place(tree, NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), PartitionSpec("batch")))
 
 
 TRAIN_NOISE, HOLDOUT_NOISE = 0, 1_000_000  # noise seeds: run indices of the training / held-out runs

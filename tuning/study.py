@@ -128,7 +128,7 @@ def _check_dir(out: str, record: dict, resume: bool) -> None:
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"--out {out!r} exists and is not a directory")
     path = os.path.join(out, CONFIG)
-    has = os.path.isdir(out) and bool(os.listdir(out))
+    has = os.path.isdir(out) and bool(set(os.listdir(out)) - {io.LOCK_NAME})
     if not resume:
         if has:
             raise ValueError(f"--out {out!r} already holds results; pass --resume to continue them or "
@@ -153,8 +153,8 @@ def _remove_fresh(out: str, created: bool) -> None:
     shutil.rmtree(os.path.join(out, "tune"), ignore_errors=True)
     if os.path.exists(os.path.join(out, CONFIG)):
         os.remove(os.path.join(out, CONFIG))
-    if created and not os.listdir(out):
-        os.rmdir(out)
+    if created and not set(os.listdir(out)) - {io.LOCK_NAME}:
+        shutil.rmtree(out, ignore_errors=True)
 
 
 def run(c: StudyConfig, out: str, resume: bool = False, chunk: Optional[int] = None, progress: bool = True,
@@ -173,6 +173,12 @@ def run(c: StudyConfig, out: str, resume: bool = False, chunk: Optional[int] = N
     fresh = not os.path.exists(os.path.join(out, CONFIG))
     created = not os.path.exists(out)
     os.makedirs(out, exist_ok=True)
+    with io.OutLock(out, "anfc study"):  # one writer per folder (a crashed run's lock is stale)
+        return _run_locked(c, out, pre, budget, ho, record, fresh, created, resume, chunk, progress, figures,
+                           log, hook)
+
+
+def _run_locked(c, out, pre, budget, ho, record, fresh, created, resume, chunk, progress, figures, log, hook):
     if fresh:
         io.write_json(os.path.join(out, CONFIG), record)
     train = training_set(pre, c)

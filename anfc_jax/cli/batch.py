@@ -12,6 +12,7 @@ import os
 import sys
 import time
 
+from .. import distributed, io
 from ..experiments import families, plant_draws
 from .common import Parser
 
@@ -36,6 +37,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="tables only")
+    distributed.add_arguments(p)
 
 
 def register(subparsers) -> None:
@@ -73,18 +75,6 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr)
 
 
-def _not_writer() -> bool:
-    """True on processes other than 0 of a multi-host run (only process 0 writes)."""
-    import jax
-    return jax.process_index() != 0
-
-
-def _device_line() -> str:
-    import jax
-    d = jax.devices()
-    return f"{len(d)} × {d[0].platform} device(s), {jax.process_count()} process(es)"
-
-
 def cmd_compare(args) -> int:
     from ..experiments import batch, compare
     from .common import enable_x64
@@ -93,7 +83,9 @@ def cmd_compare(args) -> int:
         raise ValueError(f"--worst must be >= 0, got {args.worst}")
     if args.chunk is not None and args.chunk <= 0:
         raise ValueError(f"--chunk must be an integer > 0, got {args.chunk}")
+    distributed.settings(args)  # checks the process arguments before anything starts
     enable_x64(args.dtype)
+    distributed.initialize(args)
     cfg = compare.CompareConfig(
         n=args.n, presets=(args.preset_anfc, args.preset_anc, args.preset_pid),
         families=tuple(args.families), plants=tuple(args.plants), variation_pct=args.plant_variation,
@@ -101,7 +93,7 @@ def cmd_compare(args) -> int:
     r = compare.resolve(cfg)
     chunk = batch.prepare(args.out, "compare", compare.config_dict(r), args.chunk, cfg.n, args.resume)
     _log(f"anfc compare: N={cfg.n}, 3 controllers, chunk {chunk}, horizon {r.horizon:g} s, "
-         f"{args.dtype}, {_device_line()}")
+         f"{args.dtype}, {distributed.describe()}")
     return _run_and_write(args, compare.study(r), chunk, lambda rows: compare.markdown_table(
         compare.write_outputs(r, rows, args.out, worst_k=args.worst, figures=not args.no_figures)))
 
@@ -112,12 +104,14 @@ def _run_and_write(args, study, chunk: int, write) -> int:
     from ..experiments import batch
 
     t0 = time.time()
-    rows = batch.run_study(study, args.out, chunk, progress=not args.no_progress, log=_log)
-    t_runs = time.time() - t0
-    if _not_writer():
+    if not distributed.is_writer():  # other processes compute their shards and write nothing
+        batch.run_study(study, args.out, chunk, progress=False, log=_log)
         return 0
-    table = write(rows)
-    _write_timing(args.out, t_runs, time.time() - t0, chunk)
+    with io.OutLock(args.out, f"anfc {args.command}"):  # one writer per folder
+        rows = batch.run_study(study, args.out, chunk, progress=not args.no_progress, log=_log)
+        t_runs = time.time() - t0
+        table = write(rows)
+        _write_timing(args.out, t_runs, time.time() - t0, chunk)
     print(table)
     _log(f"wrote {len(rows)} rows to {os.path.join(args.out, 'runs.csv')} ({t_runs:.1f} s of runs)")
     return 0
@@ -125,7 +119,6 @@ def _run_and_write(args, study, chunk: int, write) -> int:
 
 def _write_timing(out: str, t_runs: float, t_total: float, chunk: int) -> None:
     import jax
-    from .. import io
     io.write_json(os.path.join(out, "timing.json"), {
         "wall_s_runs": round(t_runs, 3), "wall_s_total": round(t_total, 3), "chunk": chunk,
         "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
@@ -139,11 +132,13 @@ def cmd_sweep(args) -> int:
     if args.chunk is not None and args.chunk <= 0:
         raise ValueError(f"--chunk must be an integer > 0, got {args.chunk}")
     sw = sweep.load(args.config)  # validates names and ranges before x64 matters
+    distributed.settings(args)
     enable_x64(args.dtype)
+    distributed.initialize(args)
     r = sweep.resolve(sw, args.dtype)
     chunk = batch.prepare(args.out, "sweep", sweep.config_dict(r), args.chunk, r.n_cases, args.resume)
     _log(f"anfc sweep: {len(r.points)} points × {sw.n_refs} references × {len(sw.controllers)} controllers, "
-         f"chunk {chunk}, horizon {r.horizon:g} s, {args.dtype}, {_device_line()}")
+         f"chunk {chunk}, horizon {r.horizon:g} s, {args.dtype}, {distributed.describe()}")
     return _run_and_write(args, sweep.study(r), chunk, lambda rows: sweep.markdown_table(
         r, sweep.write_outputs(r, rows, args.out, figures=not args.no_figures)))
 

@@ -93,7 +93,7 @@ def sharded_metrics_fn(controller: str, cfg: SimConfig, n_dev: int):
     return jax.jit(f, in_shardings=(shard, shard, shard, repl, repl, shard), out_shardings=shard), shard, repl
 
 
-def _place(tree, sharding):
+def place(tree, sharding):
     """Host arrays -> global arrays laid out by ``sharding`` (works on one host or several)."""
     dtype = jnp.result_type(float)
 
@@ -138,9 +138,9 @@ def evaluate(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelPa
     if not cfg.sensor.ideal and sensor is None:
         raise ValueError("evaluate: the sim's sensor is not ideal; pass the stacked SensorParams")
     batched = (params, plant, ref) if cfg.sensor.ideal else (params, plant, ref, sensor)
-    args = _place(_pad_rows(batched, size), shard)
-    spec_g = _place(spec, repl)
-    x0 = _place(np.zeros(4), repl)
+    args = place(_pad_rows(batched, size), shard)
+    spec_g = place(spec, repl)
+    x0 = place(np.zeros(4), repl)
     out = fn(*args[:3], spec_g, x0, *args[3:])
     return {k: _to_host(v)[:B] for k, v in out.items()}
 

@@ -147,10 +147,12 @@ def prepare(out: str, kind: str, config: dict, chunk: Optional[int], n_cases: in
     fp = fingerprint(config)
     code = code_hash()
     if jax.process_count() > 1:
+        # every process must use the same chunks: the automatic size depends on a host's free
+        # memory, so several processes use a fixed one (or --chunk); only process 0 reads and
+        # writes the folder, and it refuses a stored run whose chunk size differs
         if chunk is None:
-            raise ValueError("--chunk is required when running on several processes "
-                             "(the automatic size depends on each host's free memory)")
-        if jax.process_index() != 0:  # process 0 checks and writes the folder
+            chunk = multi_process_chunk(n_cases, n_devices())
+        if jax.process_index() != 0:
             return int(chunk)
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"--out {out!r} exists and is not a directory")
@@ -162,6 +164,14 @@ def prepare(out: str, kind: str, config: dict, chunk: Optional[int], n_cases: in
     io.write_json(cfg_path, {"kind": kind, "fingerprint": fp, "code": code, "chunk": int(chunk), "n_cases": n_cases,
                              "config": json.loads(json.dumps(config, default=_json_default))})
     return int(chunk)
+
+
+def multi_process_chunk(n_cases: int, n_dev: int) -> int:
+    """The chunk size every process of a multi-process run derives alike (no memory reading)."""
+    from .engine import DEFAULT_MAX_CHUNK
+
+    c = min(n_cases, DEFAULT_MAX_CHUNK)
+    return max(n_dev, (c // n_dev) * n_dev)
 
 
 def _check_resume(out, cfg_path, kind, config, fp, code, chunk, resume) -> int:
