@@ -12,6 +12,8 @@ import argparse
 import math
 import sys
 
+from anfc_jax import distributed
+
 from . import study as study_mod
 
 
@@ -75,6 +77,7 @@ def register(subparsers) -> None:
     a("--dtype", default=d.dtype, choices=("float32", "float64"))
     a("--no-progress", action="store_true", help="no progress bars")
     a("--no-figures", action="store_true", help="tables only")
+    distributed.add_arguments(p)
     p.set_defaults(func=cmd_study)
 
 
@@ -94,12 +97,19 @@ def config_from_args(args) -> study_mod.StudyConfig:
 def cmd_study(args) -> int:
     from anfc_jax.cli.common import enable_x64
 
+    distributed.settings(args)  # checks the process arguments before anything starts
     enable_x64(args.dtype)
+    distributed.initialize(args)
     c = config_from_args(args)
 
     def log(msg):
         print(msg, file=sys.stderr)
 
+    if not distributed.is_writer():  # the other processes compute their shards and write nothing in --out
+        import tempfile
+        study_mod.run(c, tempfile.mkdtemp(prefix="anfc-study-worker-"), resume=False, chunk=args.chunk,
+                      progress=False, figures=False, log=lambda msg: None)
+        return 0
     doc = study_mod.run(c, args.out, resume=args.resume, chunk=args.chunk, progress=not args.no_progress,
                         figures=not args.no_figures, log=log)
     with open(f"{args.out}/summary.md") as fh:
