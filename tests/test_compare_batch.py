@@ -15,14 +15,8 @@ ARGS = ["compare", "--n", "12", "--chunk", "4", "--horizon", "0.4", "--seed", "3
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    e = dict(os.environ)
-    # a persistent compilation cache shared by the subprocesses keeps this test short
-    e["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path_factory.mktemp("jaxcache"))
-    e["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    e["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
-    e.pop("XLA_FLAGS", None)
-    return e
+def env(subprocess_env):
+    return subprocess_env
 
 
 def _cli(args, env, **kw):

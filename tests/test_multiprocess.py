@@ -19,13 +19,8 @@ def _port() -> int:
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    e = dict(os.environ)
-    e["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path_factory.mktemp("jaxcache"))
-    e["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    e["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
-    e.pop("XLA_FLAGS", None)
-    return e
+def env(subprocess_env):
+    return subprocess_env
 
 
 def _two(args, env, timeout=300):

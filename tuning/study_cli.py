@@ -9,22 +9,15 @@ Bad input prints one line and exits with status 2 before anything is written.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 from anfc_jax import distributed
 
+from . import cli as tuning_cli
 from . import study as study_mod
 
 
-def _finite(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {s!r}")
-    return v
+_finite = tuning_cli._float  # the same number option parser as anfc-tune
 
 
 def _ratios(s: str) -> tuple:

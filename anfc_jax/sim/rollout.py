@@ -212,17 +212,20 @@ def trim_reference(ref):
                         move_dx=take(ref.move_dx, keep_m))
 
 
+def _entry_args(cfg: SimConfig, x0, ref, sensor):
+    """(x0 at rest by default, the trimmed reference, the sensor or None for an ideal one)."""
+    if x0 is None:
+        x0 = jnp.zeros((4,), jnp.result_type(float))
+    sensor_mod.check(cfg.sensor, sensor)
+    return x0, trim_reference(ref), None if cfg.sensor.ideal else sensor
+
+
 def rollout(controller: str, params, plant: PlantParams, ref, spec: FunnelParams, cfg: SimConfig,
             x0=None, jit: bool = True, sensor=None) -> Result:
     """One closed-loop run (or a batch, if called inside vmap). x0 defaults to rest at 0.
 
     ``sensor``: ``SensorParams`` for a non-ideal ``cfg.sensor`` (see ``sensor.from_spec``)."""
-    if x0 is None:
-        x0 = jnp.zeros((4,), jnp.result_type(float))
-    ref = trim_reference(ref)
-    sensor_mod.check(cfg.sensor, sensor)
-    if cfg.sensor.ideal:
-        sensor = None
+    x0, ref, sensor = _entry_args(cfg, x0, ref, sensor)
     if jit:
         return make_rollout(controller, cfg)(params, plant, ref, spec, x0, sensor)
     return _scan_rollout(controllers.get(controller), cfg, params, plant, ref, spec, x0, sensor)
@@ -232,12 +235,7 @@ def batch_rollout(controller: str, cfg: SimConfig, params, plant, ref, spec, x0=
                   axes=(0, 0, 0, None), sensor=None) -> Result:
     """vmap of ``rollout`` with ``axes`` = batch axis (0) or None for (params, plant, ref, spec)
     and, as an optional fifth entry, for ``sensor`` (default None: shared by the batch)."""
-    if x0 is None:
-        x0 = jnp.zeros((4,), jnp.result_type(float))
-    ref = trim_reference(ref)
-    sensor_mod.check(cfg.sensor, sensor)
-    if cfg.sensor.ideal:
-        sensor = None
+    x0, ref, sensor = _entry_args(cfg, x0, ref, sensor)
     axes = tuple(axes)
     if len(axes) == 4:
         axes = axes + (None,)
