@@ -31,7 +31,9 @@ from anfc_jax.sim.params import PIDParams
                                    "got 1.5"),
     ({"plant": {"alpha": 0.01, "r": 250.0}}, "plant.r must be <= 2/alpha = 200 (negative stiffness inside "
                                              "the backlash gap otherwise), got 250.0"),
-    ({"sim": {"substeps": 1.5}}, "sim.substeps must be an integer >= 1, got 1.5"),
+    ({"sim": {"substeps": 1.5}}, "sim.substeps must be an integer in [1, 256] (unrolled in the compiled step), got 1.5"),
+    ({"sim": {"substeps": 1000000}}, "sim.substeps must be an integer in [1, 256] (unrolled in the compiled step), got 1000000"),
+    ({"sim": {"horizon": 1e308}}, "sim.horizon must be at most 1e+07 samples"),
     ({"sim": {"recovery": 1}}, "sim.recovery must be true or false, got 1"),
     ({"sim": {"gain_form": "fast"}}, "sim.gain_form must be one of ['paper', 'derived'], got 'fast'"),
     ({"sim": {"horizon": 5.0, "transient": 5.0}}, "sim.transient must be in [0, horizon=5.0), got 5.0"),
@@ -46,10 +48,10 @@ from anfc_jax.sim.params import PIDParams
                                           "[1.0, 1.0, 1.0, 1.0]]"),
     ({"anfc": {"lam": [[1.0] * 4] * 3 + [[1.0, 1.0, -2.0, 1.0]]}}, "anfc.lam[3][2] must be > 0, got -2.0"),
     ({"esn": {"rho": 1.2}}, "esn.rho must be in [0, 1) (echo-state property), got 1.2"),
-    ({"esn": {"n": 0}}, "esn.n must be an integer >= 1, got 0"),
+    ({"esn": {"n": 0}}, "esn.n must be an integer in [1, 1024] (reservoir size), got 0"),
     ({"sensor": {"speed": "magic"}}, "sensor.speed must be one of ['exact', 'difference', 'filter', 'observer'], "
                                      "got 'magic'"),
-    ({"sensor": {"encoder_counts_load": 1.5}}, "sensor.encoder_counts_load must be an integer >= 0 (0 = exact), "
+    ({"sensor": {"encoder_counts_load": 1.5}}, "sensor.encoder_counts_load must be an integer in [0, 2147483647] (0 = exact), "
                                                "got 1.5"),
     ({"sensor": {"speed_tau": 0.0}}, "sensor.speed_tau must be > 0, got 0.0"),
     ({"plant": {"Jl": 0.2}}, "unknown key plant.Jl in preset; allowed keys of [plant]: "
@@ -68,7 +70,10 @@ def test_bad_value_message(d, message):
 # ------------------------------------------------------------------------- every field, every kind
 # Bad values by kind, written here independently of the schema's range text.
 _OUT_OF_RANGE = {"> 0": [0.0, -1.0], ">= 0": [-1e-9, -3.0], ">= 1": [0, -2], "in (0, 1)": [0.0, 1.0],
-                 "in [0, 1)": [1.0, -0.1], "in [0, 1]": [1.5, -0.1], "": []}
+                 "in [0, 1)": [1.0, -0.1], "in [0, 1]": [1.5, -0.1], "": [],
+                 "in [1, 256]": [0, 257], "in [1, 64]": [0, 65], "in [1, 1024]": [0, 1025],
+                 "in [0, 10000]": [-1, 10001], "in [0, 2147483647]": [-1, 2 ** 31],
+                 "in [0, 4294967295]": [-1, 2 ** 32]}
 _NOT_A_NUMBER = ["x", True, {"nested": 1.0}, [], [1.0, 2.0]]
 
 
@@ -237,7 +242,9 @@ def test_tuned_values_as_numpy_scalars_are_written_as_plain_numbers():
 def _strategy(f):
     """Valid values of one Field (the ranges written out independently of the range text)."""
     lo, hi = {"> 0": (1e-6, 1e6), ">= 0": (0.0, 1e6), "in (0, 1)": (1e-6, 1 - 1e-6), "in [0, 1)": (0.0, 0.999),
-              "in [0, 1]": (0.0, 1.0), ">= 1": (1, 50), "": (-1e6, 1e6)}[
+              "in [0, 1]": (0.0, 1.0), ">= 1": (1, 50), "": (-1e6, 1e6), "in [1, 256]": (1, 256),
+              "in [1, 64]": (1, 64), "in [1, 1024]": (1, 1024), "in [0, 10000]": (0, 10000),
+              "in [0, 2147483647]": (0, 2 ** 31 - 1), "in [0, 4294967295]": (0, 2 ** 32 - 1)}[
         f.range or (f.elem.range if f.elem is not None else "")]
     if f.kind == "number":
         return st.floats(lo, hi, allow_nan=False)
@@ -268,7 +275,8 @@ def test_random_valid_presets_round_trip_exactly(values, text):
     try:
         p = presets.from_dict(d)
     except ValueError as exc:  # only the cross-field checks may reject values each valid on its own
-        assert str(exc).startswith(("plant.r must be <= 2/alpha", "sim.transient", "sim.horizon must be at least")), exc
+        assert str(exc).startswith(("plant.r must be <= 2/alpha", "sim.transient", "sim.horizon must be at least",
+                                       "sim.horizon must be at most")), exc
         assume(False)
     q = presets.from_toml(presets.to_toml(p))
     assert q == p

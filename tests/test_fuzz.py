@@ -52,7 +52,9 @@ def _check_outcome(rc, err, out, before, field):
     if rc == 2:
         COUNTS["exit2"] += 1
         assert len(err) == 1 and err[0].startswith("anfc: error:"), err
-        assert field in err[0], (field, err[0])
+        # the field's name, or a valid value that makes the start infeasible (e.g. sim.ramp = 0:
+        # the raw reference starts outside the funnel), which the message explains
+        assert field in err[0] or "is outside the funnel" in err[0], (field, err[0])
         assert _snapshot(out) == before  # nothing written or removed
     else:
         COUNTS["exit0"] += 1
@@ -65,7 +67,7 @@ def _check_outcome(rc, err, out, before, field):
             assert all(x is None or isinstance(x, bool) or math.isfinite(x) for x in vals), (k, v)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(key=st.sampled_from(_keys()), value=HOSTILE)
 def test_mutated_preset_value(tmp_path, capsys, key, value):
     section, name = key
@@ -75,7 +77,7 @@ def test_mutated_preset_value(tmp_path, capsys, key, value):
     _check_outcome(rc, err, out, before, f"{section}.")
 
 
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(section=st.sampled_from(SECTIONS + ["run", "nonsense"]),
        name=st.text(alphabet="abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=12), value=HOSTILE)
 def test_unknown_keys_and_tables(tmp_path, capsys, section, name, value):
@@ -87,7 +89,7 @@ def test_unknown_keys_and_tables(tmp_path, capsys, section, name, value):
     _check_outcome(rc, err, out, before, section if section == "nonsense" else name)
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(J_l=st.floats(0.02, 2.0), k=st.floats(100.0, 5000.0), alpha=st.floats(0.0, 0.05),
        kscale=st.floats(0.3, 3.0), amp=st.floats(0.0, 9.0), period=st.floats(0.5, 10.0),
        controller=st.sampled_from(["anfc", "anc", "pid"]), deadzone=st.sampled_from([0.0, 1.0]))

@@ -42,12 +42,13 @@ from .fields import (Field, check_keys, check_names, check_table, choice, flag, 
 from .spec import DSCSpec, ESNSpec, Preset, SensorSpec
 
 SPEED_ESTIMATES = ("exact", "difference", "filter", "observer")
+MAX_STEPS = 1e7  # samples of one run (the recorded trajectory of a longer one would not fit in memory)
 
 RULES: dict = {
     SimConfig: {
         "h": number("> 0", "s", doc="control sample time"),
-        "substeps": integer(">= 1"),
-        "ctd_substeps": integer(">= 1"),
+        "substeps": integer("in [1, 256]", note="unrolled in the compiled step"),
+        "ctd_substeps": integer("in [1, 256]"),
         "horizon": number("> 0", "s"),
         "transient": number(">= 0", "s"),
         "gain_form": choice(GAIN_FORMS),
@@ -56,7 +57,7 @@ RULES: dict = {
         "div_error": number("> 0", "rad"),
         "record": flag(stored=False),
         "remat": flag(stored=False),
-        "unroll": integer(">= 1", stored=False),
+        "unroll": integer("in [1, 64]", stored=False),
         "sensor": flag(stored=False, doc="derived from the [sensor] table (Preset.__post_init__)"),
     },
     PlantParams: {
@@ -80,8 +81,8 @@ RULES: dict = {
         "tau_d": number(">= 0", "s", note="0 = no derivative filter"),
     },
     ESNSpec: {
-        "n": integer(">= 1"),
-        "seed": integer(">= 0"),
+        "n": integer("in [1, 1024]", note="reservoir size"),
+        "seed": integer("in [0, 4294967295]"),
         "rho": number("in [0, 1)", note="echo-state property"),
         "input_gain": number(),
         "input_scale": vector(4),
@@ -102,15 +103,15 @@ RULES: dict = {
         "aw": number("in [0, 1]", note="saturation compensation: 1 = on, 0 = off (the print)"),
     },
     SensorSpec: {
-        "encoder_counts_load": integer(">= 0", "counts/rev", note="0 = exact"),
-        "encoder_counts_motor": integer(">= 0", "counts/rev", note="0 = exact"),
+        "encoder_counts_load": integer("in [0, 2147483647]", "counts/rev", note="0 = exact"),
+        "encoder_counts_motor": integer("in [0, 2147483647]", "counts/rev", note="0 = exact"),
         "noise_load": number(">= 0", "rad"),
         "noise_motor": number(">= 0", "rad"),
         "speed": choice(SPEED_ESTIMATES),
         "speed_tau": number("> 0", "s"),
         "observer_bw": number("> 0", "rad/s"),
-        "delay": integer(">= 0", "samples"),
-        "seed": integer(">= 0"),
+        "delay": integer("in [0, 10000]", "samples"),
+        "seed": integer("in [0, 4294967295]"),
     },
 }
 # fields of ``Preset`` itself that a preset file writes inside a section
@@ -202,7 +203,11 @@ def cross_check(section: str, v: dict, where: str | None = None) -> None:
         raise ValueError(f"{w}.r must be <= 2/alpha = {2.0 / v['alpha']:g} (negative stiffness inside the "
                          f"backlash gap otherwise), got {v['r']!r}")
     if section == "sim":
-        if int(round(v["horizon"] / v["h"])) < 1:
+        n = v["horizon"] / v["h"]
+        if not n <= MAX_STEPS:  # also catches an overflow to inf
+            raise ValueError(f"{w}.horizon must be at most {MAX_STEPS:g} samples of h = {v['h']:g} s "
+                             f"({MAX_STEPS * v['h']:g} s), got {v['horizon']!r}")
+        if int(round(n)) < 1:
             raise ValueError(f"{w}.horizon must be at least one sample h={v['h']}, got {v['horizon']!r}")
         if not v["transient"] < v["horizon"]:
             raise ValueError(f"{w}.transient must be in [0, horizon={v['horizon']}), got {v['transient']!r}")
