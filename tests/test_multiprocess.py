@@ -115,3 +115,34 @@ def test_two_process_tuning_step_equals_one_process(env):
         assert two["sharded"] == 2
         assert abs(two["loss"] - one["loss"]) <= 1e-12 * abs(one["loss"])
         assert np.max(np.abs(np.asarray(two["grad"]) - np.asarray(one["grad"]))) <= 1e-12 * np.max(np.abs(one["grad"]))
+
+
+def test_killed_two_process_compare_resumes_to_the_same_rows(tmp_path, env):
+    """Both processes SIGKILLed after the first chunk, then both restarted with --resume: the rows
+    of an uninterrupted run (the stale lock of the dead writer is taken over)."""
+    import signal
+    import time
+
+    from test_compare_batch import PAUSED_CLI
+
+    args = ARGS + ["--chunk", "2"]
+    full, part = str(tmp_path / "full"), str(tmp_path / "killed")
+    rcs, outs = _two(args + ["--out", full], env)
+    assert rcs == [0, 0], [o[1][-2000:] for o in outs]
+    port = _port()
+    procs = [subprocess.Popen([sys.executable, "-c", PAUSED_CLI, *args, "--out", part, "--coordinator",
+                               f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in (0, 1)]
+    first, t0 = os.path.join(part, "parts", "chunk_000000.csv"), time.time()
+    while not os.path.exists(first):
+        assert all(p.poll() is None for p in procs), "a process ended before the first chunk"
+        assert time.time() - t0 < 240, "first chunk never appeared"
+        time.sleep(0.05)
+    for p in procs:
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+    assert not os.path.exists(os.path.join(part, "runs.csv"))
+    rcs, outs = _two(args + ["--out", part, "--resume"], env)
+    assert rcs == [0, 0], [o[1][-2000:] for o in outs]
+    assert "resuming: 1 of 3 chunks already done" in outs[0][1]
+    assert open(os.path.join(part, "runs.csv")).read() == open(os.path.join(full, "runs.csv")).read()

@@ -77,7 +77,9 @@ def test_online_loss_matches_the_rollout_record():
         eff = np.mean((u_rec / plant.u_max) ** 2)
         du = np.diff(u_rec, prepend=u_rec[0])
         per_run.append(lc.barrier * bar.mean(axis=0).sum() / 4 + lc.track * track + lc.effort * eff
-                       + lc.smooth * np.mean((du / plant.u_max) ** 2))
+                       + lc.smooth * np.mean((du / plant.u_max) ** 2)
+                       # total variation of u, |Δu| rounded below 1e-3·u_max
+                       + lc.chatter * np.mean(np.sqrt((du / plant.u_max) ** 2 + 1e-6) - 1e-3))
     np.testing.assert_allclose(float(L), np.mean(per_run), rtol=1e-12)
     assert float(parts["diverged_runs"]) == 0.0
 

@@ -58,6 +58,10 @@ def score_batch(metrics: dict, horizon: float) -> dict:
         "n_diverged": int(np.sum(div)),
         "max_abs_e1_after": num(np.max(e1_after)),  # None if any run diverged
         "median_max_abs_e1_after": num(np.median(e1_after)),
+        "p95_max_abs_e1_after": num(np.percentile(e1_after, 95)),
+        # effort over the non-diverged runs: torque total variation and share of saturated samples
+        "tv_u_mean": num(np.mean(m["tv_u"][~div])) if (~div).any() else None,
+        "saturated_share_mean": num(np.nanmean(m["saturated_share"][~div])) if (~div).any() else None,
         "rms_e1_after_mean": num(np.mean(m["rms_e1_after"][~div])) if (~div).any() else None,
     }
 

@@ -5,6 +5,10 @@ Per sample (record fields e, F, u, diverged):
     barrier_i = s·softplus((|e_i|/F_i − onset)/s)      onset = 0.9, s = 0.05 (SPEC §8)
     track     = e1²  (RMS, normalised by φ∞1 of the *start*)  or |e1| (IAE)
     effort    = (u/u_max)²,  smooth = ((u_k − u_{k−1})/u_max)²·(1/h²)·h_ref²  (h_ref = 1 ms)
+    chatter   = |u_k − u_{k−1}|/u_max per h_ref (a smoothed absolute value): the total variation
+                of the torque, linear in |Δu|, so a loop that chatters between the limits under
+                quantised speeds pays ≈ 0.06 per unit weight where a smooth one pays ≈ 0.001;
+                the squared ``smooth`` term alone barely sees it (≈ 4e-6 at its weight)
     diverged  = 1 after the loop is flagged divergent
 
 The barrier is ≈ 0 well inside the funnel, grows linearly (finite value and slope) after
@@ -29,7 +33,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-PARTS = ("barrier", "track", "effort", "smooth", "diverged", "width")  # loss parts = weight names
+PARTS = ("barrier", "track", "effort", "smooth", "chatter", "diverged", "width")  # loss parts = weight names
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +42,7 @@ class LossConfig:
     track: float = 1.0  # weight of tracking / φ∞1
     effort: float = 1e-3  # weight of mean (u/u_max)²
     smooth: float = 1e-3  # weight of mean (Δu/u_max)² per ms
+    chatter: float = 1.0  # weight of mean |Δu|/u_max per ms (total variation of u)
     diverged: float = 100.0  # weight of the diverged fraction of the horizon
     width: float = 1.0  # weight of Σ max(log(φ∞_i/φ∞_i,start), 0)² over tuned funnel widths
     tracking: str = "rms"  # "rms" | "iae"
@@ -85,11 +90,15 @@ class Acc(NamedTuple):
     smooth: jnp.ndarray
     diverged: jnp.ndarray
     u_prev: jnp.ndarray
+    chatter: jnp.ndarray
 
 
 def acc_init(dtype) -> Acc:
     z = jnp.zeros((), dtype)
-    return Acc(z, jnp.zeros((4,), dtype), z, z, z, z, z)
+    return Acc(z, jnp.zeros((4,), dtype), z, z, z, z, z, z)
+
+
+CHATTER_EPS = 1e-3  # × u_max: below this |Δu| the absolute value is rounded (finite gradient at 0)
 
 
 def barrier(e, F, lc: LossConfig):
@@ -117,6 +126,7 @@ def acc_update(acc: Acc, e, F, F1_spec, u, div, u_max, phiinf1, div_error, h, lc
         smooth=acc.smooth + jnp.square(du / u_max),
         diverged=acc.diverged + d,
         u_prev=u,
+        chatter=acc.chatter + (jnp.sqrt(jnp.square(du / u_max) + CHATTER_EPS ** 2) - CHATTER_EPS),
     )
 
 
@@ -132,6 +142,7 @@ def finish(acc: Acc, lc: LossConfig) -> dict:
         "track": lc.track * track,
         "effort": lc.effort * acc.effort / n,
         "smooth": lc.smooth * acc.smooth / n,
+        "chatter": lc.chatter * acc.chatter / n,
         "diverged": lc.diverged * acc.diverged / n,
     }
 

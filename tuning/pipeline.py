@@ -104,6 +104,10 @@ def _objective(job: Job, base, gain_form: str) -> problem.Objective:
     return problem.make_objective(job.setup, base, gain_form, job.plants, job.refs, job.setup.preset.spec)
 
 
+CASCADE_SLACK = 3.0  # auto start: the cascade if its training loss is within this factor of the best
+# (measured: default preset 0.55 vs 0.24, cascade kept; realistic 1.06 vs 0.18, its chattering cascade not)
+
+
 def choose_start(job: Job) -> Start:
     """Score each candidate on the training batch and pick one (see the module docstring)."""
     s, init = job.setup, job.cfg.init
@@ -123,10 +127,12 @@ def choose_start(job: Job) -> Start:
         found[name] = (params, gf, obj, u)
     if not scores:
         raise ValueError(f"no start point lies inside the bounds: {notes}")
-    if "cascade" in scores and math.isfinite(scores["cascade"]) and not diverging["cascade"]:
+    best = min(scores, key=lambda k: scores[k] if math.isfinite(scores[k]) else math.inf)
+    if ("cascade" in scores and math.isfinite(scores["cascade"]) and not diverging["cascade"]
+            and scores["cascade"] <= CASCADE_SLACK * scores[best]):
         name = "cascade"  # measured: it generalises where other starts over-fit (docs/tuning.md)
-    else:
-        name = min(scores, key=lambda k: scores[k] if math.isfinite(scores[k]) else math.inf)
+    else:  # e.g. under real sensors the cascade's ideal-sensor bandwidths chatter (loss 6× the preset's)
+        name = best
     params, gf, obj, u = found[name]
     job.log(f"start point: {name} (loss {scores[name]:.4g}; candidates {scores})")
     record = {"name": name, "gain_form": gf, "scores": scores, "diverging": diverging, "notes": notes,

@@ -18,10 +18,12 @@ def loss_curve(history: list, baseline: dict | None, path: str, batch: int) -> N
     fig, ax = plt.subplots(figsize=(7, 4.2))
     if history:
         x = (np.array([h["step"] for h in history]) + 1) * batch
-        ax.plot(x, [h["loss"] for h in history], "k-", lw=2, label="loss")
+        loss = np.array([h["loss"] for h in history], float)
+        ax.plot(x, np.where(np.isfinite(loss) & (loss > 0), loss, np.nan), "k-", lw=2, label="loss")
         for p in PARTS:
             if p in history[0]:
-                v = np.array([h[p] for h in history])
+                v = np.array([h[p] for h in history], float)
+                v = np.where(np.isfinite(v) & (v > 0), v, np.nan)  # a log axis takes neither 0 nor inf
                 if np.any(v > 0):
                     ax.plot(x, v, lw=1, label=p)
     if baseline:
