@@ -339,3 +339,23 @@ def test_toml_round_trip(default, tmp_path):
         assert q.sim == p.sim and q.plant == p.plant
     with pytest.raises(ValueError, match="not valid TOML"):
         presets.from_toml("[plant\nJ_l = 1")
+
+
+def test_plant_structure_drops_only_zero_terms_bitwise(default):
+    """rollout() leaves out plant terms that are zero in every run (static structure): the
+    narrowed program gives the same bits as the generic one, and the structure is right."""
+    from anfc_jax.sim.rollout import make_rollout
+
+    assert plant.structure_of(default.plant) == plant.PlantStructure(False, "smooth", False)
+    assert plant.structure_of(default.plant._replace(deadzone=1.0, dl_step=2.0)) == \
+        plant.PlantStructure(False, "hard", True)
+    stacked = jax.tree_util.tree_map(lambda *a: np.stack(a), default.plant, default.plant._replace(Fs_l=0.8,
+                                                                                                   deadzone=0.5))
+    assert plant.structure_of(stacked) == plant.PlantStructure(True, "blend", False)  # any run decides
+    ref = references.paper_case("case1", default.ramp)
+    cfg = default.sim.replace(horizon=0.3)
+    for pl in (default.plant, default.plant._replace(deadzone=1.0, dl_amp=0.5, dl_freq=2.0, Fs_m=0.3)):
+        narrowed = rollout("anfc", default.params("anfc"), pl, ref, default.spec, cfg)
+        generic = make_rollout("anfc", cfg)(default.params("anfc"), pl, ref, default.spec, jnp.zeros(4), None)
+        for a, b in zip(jax.tree_util.tree_leaves(narrowed.record), jax.tree_util.tree_leaves(generic.record)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

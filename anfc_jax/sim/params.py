@@ -111,6 +111,22 @@ class FunnelParams(NamedTuple):
 GAIN_FORMS = ("paper", "derived")
 
 
+class PlantStructure(NamedTuple):
+    """Which plant terms can be non-zero: static structure, so XLA never sees dead work.
+
+    ``GENERIC`` (everything on) is always correct; ``plant.structure_of(plant)`` narrows it from
+    the concrete values of a plant or a stacked batch; dropping a term that is exactly zero in
+    every run leaves the results bitwise unchanged (x + 0·y = x, 1·y = y).
+    """
+
+    stribeck: bool = True  # some Fs != Fc: the e^(−(ω/ωs)²) hump
+    backlash: str = "blend"  # "smooth" (deadzone = 0 everywhere), "hard" (= 1 everywhere) or "blend"
+    disturbance: bool = True  # some disturbance coefficient != 0
+
+
+GENERIC = PlantStructure()
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Static structure of a run: changing any field recompiles."""
@@ -128,6 +144,7 @@ class SimConfig:
     remat: bool = False  # jax.checkpoint the scan body (reverse mode stores only the carry per step)
     unroll: int = 1  # lax.scan unroll factor
     sensor: SensorConfig = SensorConfig()  # measurement/actuation structure (default: ideal, no extra work)
+    plant_structure: PlantStructure = GENERIC  # plant terms present (rollout() narrows it from the plant)
 
     @property
     def n_steps(self) -> int:

@@ -5,30 +5,13 @@ State x = [θl, θ̇l, θm, θ̇m]. The motor torque u is held constant over a c
 """
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .params import PlantParams
+from .params import GENERIC, PlantParams, PlantStructure
 
 
-@dataclasses.dataclass(frozen=True)
-class PlantStructure:
-    """Which plant terms can be non-zero: static, so XLA never sees dead work.
-
-    ``GENERIC`` (everything on) is always correct. ``structure_of(plant)`` narrows it from the
-    concrete values of a plant or a stacked batch of plants; dropping a term that is exactly
-    zero in every run leaves the results bitwise unchanged (x + 0·y = x, 1·y = y).
-    """
-
-    stribeck: bool = True  # some Fs != Fc: the e^(−(ω/ωs)²) hump
-    backlash: str = "blend"  # "smooth" (deadzone = 0 everywhere), "hard" (= 1 everywhere) or "blend"
-    disturbance: bool = True  # some disturbance coefficient != 0
-
-
-GENERIC = PlantStructure()
 _DIST = ("dl_const", "dl_amp", "dl_step", "dm_const", "dm_amp", "dm_step")
 
 

@@ -30,7 +30,7 @@ from . import funnel, metrics, plant as plant_mod, references, sensor as sensor_
 from . import controllers
 from .controllers import Measurement
 from .controllers.dsc import dsc_initial_errors
-from .params import FunnelParams, PlantParams, SimConfig
+from .params import GENERIC, FunnelParams, PlantParams, SimConfig
 
 
 class Record(NamedTuple):
@@ -108,8 +108,13 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
     scfg = cfg.sensor
     sensor_mod.check(scfg, sensor)
     sens_on = not scfg.ideal
+    pst = cfg.plant_structure
     dtype = jnp.result_type(x0)
     h = cfg.h
+
+    def dist_at(t):  # disturbances over [t, t+h], computed one sample ahead (none if all zero)
+        return plant_mod.disturbances(t, h, cfg.substeps, plant) if pst.disturbance else None
+
     t0 = jnp.zeros((), dtype)
     ref_c = references.split(ref)
     xd0, xdd0 = references.split_value_and_derivative(ref_c, t0)
@@ -120,7 +125,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
         xm0 = sensor_mod.measure(scfg, sensor, sens0, x0, 0, h, fx)[0]
     cstate0 = ctrl.init(params, Measurement(t0, xm0, xd0, xdd0, plant.u_max), cfg)
     carry0 = LoopCarry(plant_mod.unstack(x0), ctrl.split(cstate0), jnp.zeros((), bool), (xd0, xdd0),
-                       plant_mod.disturbances(t0, h, cfg.substeps, plant), sens0)
+                       dist_at(t0), sens0)
 
     def step(p, carry: LoopCarry, k):
         # x_d(t_k) and the plant disturbances over [t_k, t_k+1] arrive in the carry, computed
@@ -140,7 +145,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
             e = jnp.concatenate([(x[0] - xd)[None], e[1:]])  # e1 of the true load angle
             u_act, sens_new = sensor_mod.actuate(scfg, sens_new, u_cmd)
         u = plant_mod.saturate(u_act, plant)
-        xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist))
+        xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist, pst))
         css_new = ctrl.split(cs_new)
         dyn_new = (css_new, sens_new) if sens_on else css_new
         ok = functools.reduce(jnp.logical_and, [jnp.abs(v) < cfg.div_bound for v in xs_new],
@@ -152,7 +157,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
         sens_next = jax.tree_util.tree_map(freeze, sens, sens_new) if sens_on else None
         t_next = (k + 1).astype(dtype) * h
         nxt = LoopCarry(xs_next, css_next, div_new, references.split_value_and_derivative(ref_c, t_next),
-                        plant_mod.disturbances(t_next, h, cfg.substeps, plant), sens_next)
+                        dist_at(t_next), sens_next)
         # a frozen (diverged) loop reports its last good values, never NaN or inf
         fin = lambda v: jnp.where(jnp.isfinite(v), v, 0.0)
         return nxt, StepOut(t, x, xd, xd_dot, fin(u), fin(u_cmd), fin(e), fin(info.wnorm), div, div_new,
@@ -212,12 +217,15 @@ def trim_reference(ref):
                         move_dx=take(ref.move_dx, keep_m))
 
 
-def _entry_args(cfg: SimConfig, x0, ref, sensor):
-    """(x0 at rest by default, the trimmed reference, the sensor or None for an ideal one)."""
+def _entry_args(cfg: SimConfig, x0, ref, sensor, plant):
+    """(cfg with the plant's structure, x0 at rest by default, the trimmed reference, the sensor
+    or None for an ideal one)."""
     if x0 is None:
         x0 = jnp.zeros((4,), jnp.result_type(float))
     sensor_mod.check(cfg.sensor, sensor)
-    return x0, trim_reference(ref), None if cfg.sensor.ideal else sensor
+    if cfg.plant_structure == GENERIC:  # terms that are zero in every run are left out (static)
+        cfg = cfg.replace(plant_structure=plant_mod.structure_of(plant))
+    return cfg, x0, trim_reference(ref), None if cfg.sensor.ideal else sensor
 
 
 def rollout(controller: str, params, plant: PlantParams, ref, spec: FunnelParams, cfg: SimConfig,
@@ -225,7 +233,7 @@ def rollout(controller: str, params, plant: PlantParams, ref, spec: FunnelParams
     """One closed-loop run (or a batch, if called inside vmap). x0 defaults to rest at 0.
 
     ``sensor``: ``SensorParams`` for a non-ideal ``cfg.sensor`` (see ``sensor.from_spec``)."""
-    x0, ref, sensor = _entry_args(cfg, x0, ref, sensor)
+    cfg, x0, ref, sensor = _entry_args(cfg, x0, ref, sensor, plant)
     if jit:
         return make_rollout(controller, cfg)(params, plant, ref, spec, x0, sensor)
     return _scan_rollout(controllers.get(controller), cfg, params, plant, ref, spec, x0, sensor)
@@ -235,7 +243,7 @@ def batch_rollout(controller: str, cfg: SimConfig, params, plant, ref, spec, x0=
                   axes=(0, 0, 0, None), sensor=None) -> Result:
     """vmap of ``rollout`` with ``axes`` = batch axis (0) or None for (params, plant, ref, spec)
     and, as an optional fifth entry, for ``sensor`` (default None: shared by the batch)."""
-    x0, ref, sensor = _entry_args(cfg, x0, ref, sensor)
+    cfg, x0, ref, sensor = _entry_args(cfg, x0, ref, sensor, plant)
     axes = tuple(axes)
     if len(axes) == 4:
         axes = axes + (None,)
