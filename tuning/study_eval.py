@@ -97,34 +97,12 @@ def run(base, tuned: dict, ho: HeldOut, out: str, dtype: str, chunk, resume: boo
 
 # ------------------------------------------------------------------------------ statistics
 
-def _col(rows, key) -> np.ndarray:
-    return np.array([np.nan if r.get(key) in (None, "") else float(r[key]) for r in rows])
-
-
 def heldout_summary(rows: Sequence[dict], controller: str) -> dict:
-    """The held-out statistics of one controller (``HELDOUT_KEYS``).
+    """The held-out statistics of one controller (``HELDOUT_KEYS``), from the one statistics
+    module of the experiments (``anfc_jax.experiments.stats``): violation_rate_runs and
+    violation_share_samples over all runs, percentiles and means over the non-diverged ones
+    (None if none is left), diverged: the count."""
+    from anfc_jax.experiments import stats
 
-    violation_rate_runs: share of runs with any sample |e1| ≥ F1 or diverged; violation_share_
-    samples: mean share of samples outside F1 (a diverged run counts every sample from its
-    divergence on); max|e1| percentiles (whole run), mean RMS e1 and mean TV(u) over the
-    non-diverged runs (None if none is left); diverged: the count.
-    """
-    rs = [r for r in rows if r["controller"] == controller]
-    div = _col(rs, "diverged") > 0
-    vf = _col(rs, "violation_fraction")
-    live = ~div
-
-    def over_live(key, reduce):
-        v = _col(rs, key)[live]
-        v = v[np.isfinite(v)]
-        return float(reduce(v)) if v.size else None
-
-    return {
-        "violation_rate_runs": float(np.mean((vf > 0) | div)) if rs else None,
-        "violation_share_samples": float(np.mean(vf)) if rs else None,
-        "max_abs_e1_p50": over_live("max_abs_e1", lambda v: np.percentile(v, 50)),
-        "max_abs_e1_p95": over_live("max_abs_e1", lambda v: np.percentile(v, 95)),
-        "rms_e1_mean": over_live("rms_e1", np.mean),
-        "tv_u_mean": over_live("tv_u", np.mean),
-        "diverged": int(np.sum(div)),
-    }
+    s = stats.summarize_rows(rows, [controller]).get(controller, {})
+    return {k: s.get(k) for k in HELDOUT_KEYS}
