@@ -13,7 +13,6 @@ import dataclasses
 import os
 from typing import Sequence
 
-import numpy as np
 
 from anfc_jax import __version__
 from anfc_jax.config import presets
