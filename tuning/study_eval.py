@@ -13,7 +13,6 @@ import dataclasses
 import os
 from typing import Sequence
 
-
 from anfc_jax import __version__
 from anfc_jax.config import presets
 from anfc_jax.experiments import batch, families, plant_draws
