@@ -438,8 +438,8 @@ def bandwidths(sv: Servo, sens: Sensing, phiinf1: float, scale: float = 1.0):
     c4 = _max_gain(lambda c: _estimate_phase(sens, c, sv.h), PHASE_SPEED, 3.0 * w0[3])
     s_speed = c4 / (3.0 * w0[3])
     # angle loops (1: load, 3: motor) act on the encoder angles: delay budget only
-    c3 = 3.0 * w0[2] if not sens.delay else min(3.0 * w0[2], PHASE_DELAY_ANGLE / (sens.delay * sv.h))
-    s_angle = c3 / (3.0 * w0[2])
+    c_delay = PHASE_DELAY_ANGLE / (sens.delay * sv.h) if sens.delay else math.inf
+    s_angle = min(1.0, c_delay / (3.0 * w0[2]))
     w = w0 * np.array([s_angle, s_speed, s_angle, s_speed])
     notes["speed_loop_factor"], notes["angle_loop_factor"] = float(s_speed), float(s_angle)
     # quantisation: the torque a count flip asks, per pair (motor: J_m·c4·(c3 + g); load: J·c2·(c1 + g))
@@ -461,7 +461,7 @@ def bandwidths(sv: Servo, sens: Sensing, phiinf1: float, scale: float = 1.0):
     w = w * float(scale)
     # the motor loops hold the motor against the model's shaft stiffness inside a backlash gap:
     # c3·c4 >= GAP_MARGIN·k/J_m (raise ω3 up to the angle loop's limit)
-    c3_max = min(C3H_MAX / sv.h, c3 if sens.delay else C3H_MAX / sv.h)
+    c3_max = min(C3H_MAX / sv.h, c_delay)
     if sens.counts_motor > 0:  # the count torque J_m·c4·(c3 + g)·Δ stays within COUNT_SHARE·u_max
         c3_max = min(c3_max, COUNT_SHARE * sv.u_max * sens.counts_motor / (2.0 * math.pi * sv.J_m * 3.0 * w[3]) - g)
     c3_max = max(c3_max, 3.0 * w[2])
@@ -484,11 +484,12 @@ _PAPER_W0 = 400.0 * np.asarray(cascade.RATIOS)
 EDGE_KAPPA = tuple(_edge_torque(0.21, 0.01, 3.0 * _PAPER_W0) * np.array([2.0, 0.2, 20.0]) / 30.0)
 
 
-def _funnels(sv: Servo, phiinf1: float):
+def _funnels(sv: Servo, phiinf1: float, w):
     """(φ∞, floors active): cascade.py's widths at the sample-rate bandwidths (the error each loop
-    hands inwards), each at least the error whose correction asks EDGE_KAPPA_i·u_max."""
+    hands inwards), each at least the error whose correction at the loops' own bandwidths ``w``
+    asks EDGE_KAPPA_i·u_max."""
     w0 = OMEGA4_H / sv.h * np.asarray(cascade.RATIOS)
-    floor = np.asarray(EDGE_KAPPA) * sv.u_max / _edge_torque(sv.J, sv.J_m, 3.0 * w0)
+    floor = np.asarray(EDGE_KAPPA) * sv.u_max / _edge_torque(sv.J, sv.J_m, 3.0 * np.asarray(w))
     phi = np.zeros(4)
     phi[0] = phiinf1
     formula = [lambda: cascade.C_PHI[0] * w0[1] * phi[0],
@@ -527,7 +528,7 @@ def cascade_start(preset, controller: str, scale: float = 1.0):
     spec = preset.spec
     phi1 = float(np.asarray(spec.phiinf)[0])
     w, notes = bandwidths(sv, sens, phi1, scale)
-    phiinf, floors = _funnels(sv, phi1)
+    phiinf, floors = _funnels(sv, phi1, w)
     # today's cascade where the start is today's (kept bit for bit: the paper-preset tuning result
     # depends on it): its widening inner funnels; everywhere else constant inner funnels (measured
     # better: the widening divides the start-up gains by 1 + 0.12/0.028 = 5.3, docs/starts.md)
