@@ -1,29 +1,43 @@
-"""The tuning loss: per-sample terms of the closed-loop record, summed to a few parts.
+"""The tuning loss: per-sample terms summed inside the scan, then one number per run that
+orders outcomes, and the batch reduction.
 
-Per sample (record fields e, F, u, diverged):
+Per live sample (before the run diverged; ``o`` = the closed loop's step output):
 
-    barrier_i = s·softplus((|e_i|/F_i − onset)/s)      onset = 0.9, s = 0.05 (SPEC §8)
-    track     = e1²  (RMS, normalised by φ∞1 of the *start*)  or |e1| (IAE)
-    effort    = (u/u_max)²,  smooth = ((u_k − u_{k−1})/u_max)²·(1/h²)·h_ref²  (h_ref = 1 ms)
-    chatter   = |u_k − u_{k−1}|/u_max per h_ref (a smoothed absolute value): the total variation
-                of the torque, linear in |Δu|, so a loop that chatters between the limits under
-                quantised speeds pays ≈ 0.06 per unit weight where a smooth one pays ≈ 0.001;
-                the squared ``smooth`` term alone barely sees it (≈ 4e-6 at its weight)
-    diverged  = 1 after the loop is flagged divergent
+    barrier_i  = s·softplus((|e_i|/F_i − onset)/s)       onset = 0.9, s = 0.05 (SPEC §8)
+    track      = (e1/φ∞1)²  (RMS)  or |e1|/φ∞1 (IAE);  φ∞1 of the *start*
+    effort     = (u/u_max)²
+    smooth     = (Δu/u_max)² per ms
+    chatter    = |Δu|/u_max per ms (smoothed |·|): the torque's total variation
+    saturation = s_u·softplus((|u_cmd|/u_max − 1)/s_u), s_u = 0.02: the command beyond the limit
+    tv         = |Δu| in N·m (the exact value; the slope of the rounded |·|), for the effort budget
 
-The barrier is ≈ 0 well inside the funnel, grows linearly (finite value and slope) after
-a violation, and never sees a power at 0 or a clip. After divergence the state is frozen
-(finite), the barrier and tracking terms take fixed values (1 per surface and
-div_error/φ∞1) so a run that diverges earlier always costs more, but those samples carry
-no gradient.
+Per run, the bounded parts are means over the live samples, weighted and summed to ``raw``.
+Then the run's loss orders outcomes (issue 15):
+
+    bounded run:   S = raw/(1 + raw/cap)                       in [0, cap)
+    diverged run:  cap + W·lost + (W/(2n))·S/cap               lost = share of the n samples
+                                                               after the divergence, W = ``diverged``
+
+The batch adds the effort budget, ``budget``·max(ΣTV/Σbudget − 1, 0)² over its runs
+(``Cases.tv_budget``: ratio·tv_ref + floor per run, set from the effort constraint): a batch
+penalty, like the constraint it mirrors (the mean TV(u) of the validation runs), so a run with
+little reference activity and a sensor-noise floor of torque activity cannot dominate it.
+
+So **any diverged run costs more than any bounded run**, and a run that diverges later always
+costs less than one that diverges sooner (one sample more alive lowers the loss by W/n, the
+pre-divergence part adds less than W/(2n)). Once a run has diverged nothing of it counts any
+more (no effort or chatter of a frozen loop). The gradient of a diverged run is that of S
+(its live part: how far the errors grew before it diverged); the value is the ordered one
+(``S + stop_gradient(ordered − S)``), so value-based searches (CMA-ES, validation) see the
+order and Adam still gets a slope out of divergence.
 
 The tracking funnel F1 is the user's specification: surface 1's barrier and the tracking
 normalisation use the spec funnel and the *start* φ∞1, never a tuned one, so widening the
-funnel cannot lower the loss. Inner funnels F2..F4 are design parameters: when tuned,
-their barrier uses the tuned funnel and ``width``·Σ max(log(φ∞_i/φ∞_i(start)), 0)² is
-added: widening costs, narrowing is neither rewarded nor penalised (a symmetric log term
-was tried first; its reward for narrowing drove inner funnels so tight that the tuned loop
-chattered and left F2..F4, see docs/tuning.md).
+funnel cannot lower the loss. Inner funnels F2..F4 are design parameters (ANFC): their
+barrier uses the tuned funnel and ``width``·Σ max(log(φ∞_i/φ∞_i(start)), 0)² is added by the
+objective. The scan also counts what the constraints of the selection need
+(``select.py``): samples outside each funnel, saturated samples, the torque's total
+variation and max|e1| after the transient.
 """
 from __future__ import annotations
 
@@ -33,7 +47,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-PARTS = ("barrier", "track", "effort", "smooth", "chatter", "diverged", "width")  # loss parts = weight names
+PARTS = ("barrier", "track", "effort", "smooth", "chatter", "saturation", "budget", "diverged",
+         "width")  # loss parts = weight names
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,12 +58,15 @@ class LossConfig:
     effort: float = 1e-3  # weight of mean (u/u_max)²
     smooth: float = 1e-3  # weight of mean (Δu/u_max)² per ms
     chatter: float = 1.0  # weight of mean |Δu|/u_max per ms (total variation of u)
-    diverged: float = 100.0  # weight of the diverged fraction of the horizon
+    saturation: float = 10.0  # weight of the mean commanded torque beyond u_max (share of u_max)
+    budget: float = 10.0  # weight of max(TV(u)/budget − 1, 0)² per run
+    diverged: float = 100.0  # W: a diverged run costs cap + W·(share of the horizon lost)
     width: float = 1.0  # weight of Σ max(log(φ∞_i/φ∞_i,start), 0)² over tuned funnel widths
     tracking: str = "rms"  # "rms" | "iae"
     surfaces: tuple = (1.0, 1.0, 1.0, 1.0)  # barrier weight per error surface (0 = off)
     onset: float = 0.9  # barrier starts at |e|/F = onset
     softness: float = 0.05
+    cap: float = 100.0  # a bounded run's loss stays below cap; a diverged one costs at least cap
     aggregate: str = "mean"  # over the batch: "mean" | "cvar" | "worst"
     cvar_alpha: float = 0.25  # fraction of worst runs averaged by "cvar"
 
@@ -81,70 +99,118 @@ def parse_weights(text: str | None, base: LossConfig) -> LossConfig:
 
 
 class Acc(NamedTuple):
-    """Running sums of the per-sample terms (one run)."""
+    """Running sums of one run (live samples only, except ``n``)."""
 
-    n: jnp.ndarray
+    n: jnp.ndarray  # samples
+    n_live: jnp.ndarray  # samples before divergence
     barrier: jnp.ndarray  # (4,)
     track: jnp.ndarray
     effort: jnp.ndarray
     smooth: jnp.ndarray
-    diverged: jnp.ndarray
-    u_prev: jnp.ndarray
     chatter: jnp.ndarray
+    saturation: jnp.ndarray
+    tv: jnp.ndarray  # N·m, Σ |Δu| (total variation of the applied torque)
+    viol: jnp.ndarray  # (4,) samples with |e_i| >= F_i (F1 = the spec)
+    n_sat: jnp.ndarray  # samples with |u| >= u_max (applied torque)
+    max_e1_after: jnp.ndarray  # rad, max |e1| at t >= transient
+    u_prev: jnp.ndarray
 
 
 def acc_init(dtype) -> Acc:
     z = jnp.zeros((), dtype)
-    return Acc(z, jnp.zeros((4,), dtype), z, z, z, z, z, z)
+    z4 = jnp.zeros((4,), dtype)
+    return Acc(z, z, z4, z, z, z, z, z, z, z4, z, z, z)
 
 
 CHATTER_EPS = 1e-3  # × u_max: below this |Δu| the absolute value is rounded (finite gradient at 0)
+SAT_SOFTNESS = 0.02  # share of u_max: width of the saturation penalty's knee
 
 
 def barrier(e, F, lc: LossConfig):
     return lc.softness * jax.nn.softplus((jnp.abs(e) / F - lc.onset) / lc.softness)
 
 
-def acc_update(acc: Acc, e, F, F1_spec, u, div, u_max, phiinf1, div_error, h, lc: LossConfig) -> Acc:
-    """Add one sample. e, F: (4,) error surfaces and their funnels (F[0] is ignored: the spec
-    F1_spec is used for surface 1); div: diverged at or before this sample."""
+def _sabs(x, eps):
+    """|x| rounded below eps (finite slope at 0), 0 at 0."""
+    return jnp.sqrt(jnp.square(x) + eps * eps) - eps
+
+
+def _exact_abs(x, eps):
+    """|x| in value, the slope of the rounded |x| (finite at 0) in the gradient."""
+    r = _sabs(x, eps)
+    return r + jax.lax.stop_gradient(jnp.abs(x) - r)
+
+
+def acc_update(acc: Acc, e, F, F1_spec, u, u_cmd, div, after, u_max, phiinf1, h, lc: LossConfig) -> Acc:
+    """Add one sample. e, F: (4,) error surfaces and their funnels (F[0] is replaced by the spec
+    F1_spec); u: the applied torque, u_cmd: the command; div: diverged at or before this
+    sample (then nothing is added); after: t >= transient."""
     Fb = F.at[0].set(F1_spec)
+    live = ~div
+    lf = live.astype(e.dtype)
     b = barrier(e, Fb, lc)
-    if lc.tracking == "rms":
-        tr = jnp.square(e[0] / phiinf1)
-        tr_div = (div_error / phiinf1) ** 2
-    else:
-        tr = jnp.abs(e[0]) / phiinf1
-        tr_div = div_error / phiinf1
-    du = jnp.where(acc.n > 0, u - acc.u_prev, 0.0) * (1e-3 / h)
-    d = div.astype(e.dtype)
+    tr = jnp.square(e[0] / phiinf1) if lc.tracking == "rms" else jnp.abs(e[0]) / phiinf1
+    first = acc.n == 0
+    du = jnp.where(first, 0.0, u - acc.u_prev)
+    du_ms = du * (1e-3 / h)
+    sat = SAT_SOFTNESS * jax.nn.softplus((jnp.abs(u_cmd) / u_max - 1.0) / SAT_SOFTNESS)
+    keep = lambda total, x: total + jnp.where(live, x, 0.0)
     return Acc(
         n=acc.n + 1,
-        barrier=acc.barrier + jnp.where(div, 1.0, b),
-        track=acc.track + jnp.where(div, tr_div, tr),
-        effort=acc.effort + jnp.square(u / u_max),
-        smooth=acc.smooth + jnp.square(du / u_max),
-        diverged=acc.diverged + d,
+        n_live=acc.n_live + lf,
+        barrier=keep(acc.barrier, b),
+        track=keep(acc.track, tr),
+        effort=keep(acc.effort, jnp.square(u / u_max)),
+        smooth=keep(acc.smooth, jnp.square(du_ms / u_max)),
+        chatter=keep(acc.chatter, _sabs(du_ms / u_max, CHATTER_EPS)),
+        saturation=keep(acc.saturation, sat),
+        tv=keep(acc.tv, _exact_abs(du, CHATTER_EPS * u_max)),
+        viol=keep(acc.viol, (jnp.abs(e) >= Fb).astype(e.dtype)),
+        n_sat=keep(acc.n_sat, (jnp.abs(u) >= u_max).astype(e.dtype)),
+        max_e1_after=jnp.maximum(acc.max_e1_after, jnp.where(live & after, jnp.abs(e[0]), 0.0)),
         u_prev=u,
-        chatter=acc.chatter + (jnp.sqrt(jnp.square(du / u_max) + CHATTER_EPS ** 2) - CHATTER_EPS),
     )
 
 
-def finish(acc: Acc, lc: LossConfig) -> dict:
-    """Weighted parts of one run (the width part is added by the caller)."""
-    n = jnp.maximum(acc.n, 1.0)
+def parts(acc: Acc, lc: LossConfig) -> dict:
+    """Weighted bounded parts of one run (means over its live samples)."""
+    n_live = jnp.maximum(acc.n_live, 1.0)
+    mean = lambda x: x / n_live
     sw = jnp.asarray(lc.surfaces, acc.barrier.dtype)
-    track = acc.track / n
+    track = mean(acc.track)
     if lc.tracking == "rms":
         track = jnp.sqrt(track + 1e-12)
     return {
-        "barrier": lc.barrier * jnp.sum(sw * acc.barrier / n[..., None], axis=-1) / max(sum(lc.surfaces), 1e-12),
+        "barrier": lc.barrier * jnp.sum(sw * mean(acc.barrier), axis=-1) / max(sum(lc.surfaces), 1e-12),
         "track": lc.track * track,
-        "effort": lc.effort * acc.effort / n,
-        "smooth": lc.smooth * acc.smooth / n,
-        "chatter": lc.chatter * acc.chatter / n,
-        "diverged": lc.diverged * acc.diverged / n,
+        "effort": lc.effort * mean(acc.effort),
+        "smooth": lc.smooth * mean(acc.smooth),
+        "chatter": lc.chatter * mean(acc.chatter),
+        "saturation": lc.saturation * mean(acc.saturation),
     }
+
+
+BOUNDED = ("barrier", "track", "effort", "smooth", "chatter", "saturation")
+
+
+def budget_penalty(tv, tv_budget, lc: LossConfig):
+    """``budget``·max(ΣTV/Σbudget − 1, 0)² over a batch (inf budgets: 0)."""
+    total = jnp.sum(jnp.where(jnp.isfinite(tv_budget), tv_budget, 0.0))
+    finite = jnp.all(jnp.isfinite(tv_budget))
+    over = jnp.maximum(jnp.sum(tv) / jnp.where(finite & (total > 0), total, 1.0) - 1.0, 0.0)
+    return jnp.where(finite & (total > 0), lc.budget * jnp.square(over), 0.0)
+
+
+def run_loss(acc: Acc, lc: LossConfig):
+    """(loss of one run, its parts, lost): the ordered loss of the module docstring."""
+    p = parts(acc, lc)
+    raw = sum(p[k] for k in BOUNDED)
+    S = raw / (1.0 + raw / lc.cap)
+    lost = 1.0 - acc.n_live / jnp.maximum(acc.n, 1.0)
+    W = lc.diverged
+    ordered = jnp.where(lost > 0, lc.cap + W * lost + (W / (2.0 * jnp.maximum(acc.n, 1.0))) * S / lc.cap, S)
+    p["diverged"] = W * lost
+    return S + jax.lax.stop_gradient(ordered - S), p, lost
 
 
 def aggregate(values, lc: LossConfig):

@@ -4,10 +4,10 @@ The per-sample step is the rollout's own (``anfc_jax.sim.rollout.closed_loop``: 
 torque limit, plant RK4, divergence freeze; ``tests/test_tuning_objective.py`` checks the
 two scans agree); this scan differs from ``anfc_jax.sim.rollout`` in three things tuning needs:
 
-* the loss parts are summed inside the scan from the per-sample record quantities (e, F,
-  u, diverged), so no T-long trajectory is kept for the backward pass;
+* the loss sums (``loss.Acc``) are accumulated inside the scan from the per-sample step
+  output, so no T-long trajectory is kept for the backward pass;
 * checkpointing: each sample body is ``jax.checkpoint``-ed, so reverse mode keeps one
-  small carry per sample (plant, CTD, reservoir, weights, loss sums: ~70 numbers) and
+  small carry per sample (plant, CTD, reservoir, weights, loss sums: ~80 numbers) and
   recomputes the RK4 stages, not the ~thousands of intermediates of a step. With
   ``segment`` = S > 0 a second level is added: segments of S samples are checkpointed
   too, so only one carry per segment plus the S of the segment being replayed are kept
@@ -53,8 +53,8 @@ def loss_rollout(controller: str, cfg: SimConfig, lc: loss_mod.LossConfig, own_f
                  segment: int, truncate: bool, params, plant, ref, spec, phiinf1, x0, sensor=None) -> loss_mod.Acc:
     """Loss sums of one closed-loop run (vmap over plant/ref for a batch).
 
-    own_funnel: the barrier of surfaces 2..4 uses the controller's own (tuned) funnel
-    (ANFC); otherwise the spec funnel. Surface 1 always uses the spec funnel.
+    own_funnel: the barrier and the violation count of surfaces 2..4 use the controller's own
+    (tuned) funnel (ANFC); otherwise the spec funnel. Surface 1 always uses the spec funnel.
     """
     dtype = jnp.result_type(x0)
     h = cfg.h
@@ -68,8 +68,8 @@ def loss_rollout(controller: str, cfg: SimConfig, lc: loss_mod.LossConfig, own_f
         st, o = step(p, st._replace(xs=xs, cs=cs, sens=sens), k)
         F_spec = funnel.boundary(o.t, spec.phi0, spec.phiinf, spec.a).F
         F = funnel.boundary(o.t, p.phi0, p.phiinf, p.a).F if own_funnel else F_spec
-        acc = loss_mod.acc_update(acc, o.e, F, F_spec[0], o.u, o.div, plant.u_max, phiinf1,
-                                  cfg.div_error, h, lc)
+        acc = loss_mod.acc_update(acc, o.e, F, F_spec[0], o.u, o.u_cmd, o.div_new, o.t >= cfg.transient,
+                                  plant.u_max, phiinf1, h, lc)
         return (st, acc), None
 
     body_c = jax.checkpoint(body)
