@@ -1,19 +1,18 @@
-"""Tuning problems: a batch of (reference, plant draw) pairs and the objective over it.
+"""The tuning objective: the loss of a parameter vector u over a batch of cases (``data.Cases``).
 
-The draws are the shared generators of ``anfc_jax.experiments``, so tuning, compare and
-sweep mean the same thing by a perturbed plant and by a reference family:
+One ``Objective`` per (start point, static structure): its compiled programs take the cases as
+an argument, so a fresh minibatch per step (``data.Stream.batch``) reuses them, and the same
+objective scores the validation set. Four programs, each compiled once per ``Static``:
 
-* plants: ``plant_draws.draw("perturbed", ...)``: J_m, J_l, b_m, b_l, k, α and the
-  Coulomb/static friction levels scaled by independent uniform factors in [1 − p, 1 + p];
-  r is rescaled with α so that r·α, the backlash shape, is kept. The controller's model
-  stays nominal.
-* references: ``families.generate`` of the families ``REF_FAMILIES`` (sines and 2–4-tone
-  multisines from rest, feasibility-scaled to the plant's speed and acceleration limits).
+* ``value_and_grad(u, cases)``: Adam's step;
+* ``value(u, cases)``: the loss alone;
+* ``population_value(U, cases)``: the loss of each row of U in one vmapped call (CMA-ES, the
+  start candidates);
+* ``evaluate(u, cases)``: the loss and the per-run figures the selection's constraints need
+  (``select.summarize``), in one forward pass.
 
-Case i draws from the generators' own seeding (``default_rng([seed, 0 or 1, i])``), so a
-case does not depend on the batch size. The training batch starts with the paper's two
-cases on the nominal plant (cases 0 and 1), then cases 2..B−1; the held-out set uses the
-seed ``seed + HOLDOUT_SEED_OFFSET`` and only random cases.
+loss = aggregate_b(ordered per-run loss, ``loss.run_loss``) + width·Σ_tuned max(log(φ∞_i/φ∞_i,start), 0)²
+       + budget·max(ΣTV/Σbudget − 1, 0)² (``loss.budget_penalty``).
 """
 from __future__ import annotations
 
@@ -25,54 +24,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax.experiments.engine import place, run_sensors
-from anfc_jax.experiments import families, plant_draws
-from anfc_jax.sim import controllers, references
+from anfc_jax.experiments.engine import place
+from anfc_jax.sim import controllers
 from anfc_jax.sim.params import FunnelParams, SimConfig
-from anfc_jax.sim.rollout import narrow
 
 from . import loss as loss_mod
-from . import sim
+from . import loss_scan
 from .space import ParamSpace
-
-REF_FAMILIES = ("sine", "multisine")
-HOLDOUT_SEED_OFFSET = 100_003
-
-
-def stack_tree(items):
-    """Stack pytrees of the same structure along a new leading (batch) axis, as float arrays."""
-    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x, dtype=float) for x in xs]), *items)
-
-
-def _concat(a, b):
-    return jax.tree_util.tree_map(lambda x, y: np.concatenate([x, y]), a, b)
-
-
-def draw_cases(preset, indices, perturb: float, seed: int, horizon: float):
-    """Stacked (plants, refs) of random cases ``indices``: perturbed plants, REF_FAMILIES."""
-    idx = [int(i) for i in indices]
-    refs, _ = families.generate(idx, REF_FAMILIES, seed, horizon, preset.ramp)
-    kind = "perturbed" if perturb > 0 else "nominal"
-    plants = [plant_draws.draw(kind, np.random.default_rng([int(seed), 1, i]), preset.plant, 100.0 * perturb,
-                               horizon) for i in idx]
-    return stack_tree(plants), refs
-
-
-def training_set(preset, batch: int, perturb: float, seed: int, horizon: float):
-    """B training pairs: the paper's two cases on the nominal plant, then random cases 2..B−1."""
-    n_paper = min(batch, len(references.PAPER_CASES))
-    plants = stack_tree([preset.plant] * n_paper)
-    refs = references.stack([references.paper_case(c, ramp=preset.ramp)
-                             for c in references.PAPER_CASES[:n_paper]])
-    if batch > n_paper:
-        p, r = draw_cases(preset, range(n_paper, batch), perturb, seed, horizon)
-        plants, refs = _concat(plants, p), _concat(refs, r)
-    return plants, refs
-
-
-def holdout_set(preset, n: int, perturb: float, seed: int, horizon: float):
-    """n held-out pairs, all random, from another seed than the training batch."""
-    return draw_cases(preset, range(n), perturb, seed + HOLDOUT_SEED_OFFSET, horizon)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,36 +52,62 @@ def width_mask(space: ParamSpace) -> np.ndarray:
     return m
 
 
-def objective_loss(st: Static, u, base, plants, refs, spec, phiinf_start, sensors=None):
-    """(loss, parts) of u over a batch of (plant, ref) pairs.
-
-    loss = aggregate_b(Σ weighted parts of run b) + width·Σ_tuned max(log(φ∞_i/φ∞_i,start), 0)².
-    Parts are batch means (for display); surface 1 uses the spec funnel and φ∞1(start).
-    """
+def _runs(st: Static, u, base, cases, spec, phiinf_start):
+    """(per-run loss (B,), per-run parts, per-run lost share, loss sums, params)."""
     space = st.space
     p = space.apply(u, base)
     dtype = jnp.result_type(u)
     x0 = jnp.zeros((4,), dtype)
     own = controllers.get(space.controller).own_funnel
-    f = functools.partial(sim.loss_rollout, space.controller, st.cfg, st.lc, own, st.segment, st.truncate)
-    axes = (None, 0, 0, None, None, None, None if sensors is None else 0)  # sensors: per-run noise seeds
-    acc = jax.vmap(f, in_axes=axes)(p, plants, refs, spec, phiinf_start[0], x0, sensors)
-    parts = loss_mod.finish(acc, st.lc)
-    per_run = sum(parts.values())
-    total = loss_mod.aggregate(per_run, st.lc)
-    mask = width_mask(space)
-    width = jnp.zeros((), dtype)
-    if mask.any() and st.lc.width > 0:
-        widen = jnp.maximum(jnp.log(jnp.asarray(p.phiinf) / phiinf_start), 0.0)
-        width = st.lc.width * jnp.sum(mask * widen ** 2)
+    f = functools.partial(loss_scan.loss_rollout, space.controller, st.cfg, st.lc, own, st.segment, st.truncate)
+    axes = (None, 0, 0, None, None, None, None if cases.sensors is None else 0)  # sensors: per-run noise seeds
+    acc = jax.vmap(f, in_axes=axes)(p, cases.plants, cases.refs, spec, phiinf_start[0], x0, cases.sensors)
+    per_run, parts, lost = jax.vmap(lambda a: loss_mod.run_loss(a, st.lc))(acc)
+    return per_run, parts, lost, acc, p
+
+
+def _width(st: Static, p, phiinf_start, dtype):
+    mask = width_mask(st.space)
+    if not mask.any() or st.lc.width <= 0:
+        return jnp.zeros((), dtype)
+    widen = jnp.maximum(jnp.log(jnp.asarray(p.phiinf) / phiinf_start), 0.0)
+    return st.lc.width * jnp.sum(mask * widen ** 2)
+
+
+def objective_loss(st: Static, u, base, cases, spec, phiinf_start):
+    """(loss, parts) of u over a batch of cases; parts are batch means (for display)."""
+    per_run, parts, lost, acc, p = _runs(st, u, base, cases, spec, phiinf_start)
+    dtype = jnp.result_type(u)
+    width = _width(st, p, phiinf_start, dtype)
+    budget = loss_mod.budget_penalty(acc.tv, cases.tv_budget, st.lc)
     out = {k: jnp.mean(v) for k, v in parts.items()}
     out["width"] = width
-    out["diverged_runs"] = jnp.sum(acc.diverged > 0).astype(dtype)
-    return total + width, out
+    out["budget"] = budget
+    out["diverged_runs"] = jnp.sum(lost > 0).astype(dtype)
+    return loss_mod.aggregate(per_run, st.lc) + width + budget, out
+
+
+def evaluate(st: Static, u, base, cases, spec, phiinf_start):
+    """(loss, per-run figures): what validation records and the constraints read.
+
+    Per run: ``loss`` (the ordered run loss), ``diverged`` (0/1), ``viol`` (4,) share of
+    samples outside each funnel, ``saturated_share`` (applied torque at the limit), ``tv_u``
+    (N·m, smoothed total variation), ``tv_ref``, ``max_abs_e1_after`` (rad; over live samples).
+    """
+    per_run, parts, lost, acc, p = _runs(st, u, base, cases, spec, phiinf_start)
+    width = _width(st, p, phiinf_start, jnp.result_type(u)) + loss_mod.budget_penalty(acc.tv, cases.tv_budget, st.lc)
+    n_live = jnp.maximum(acc.n_live, 1.0)
+    runs = {"loss": per_run, "diverged": (lost > 0).astype(per_run.dtype),
+            "viol": acc.viol / jnp.maximum(acc.n, 1.0)[:, None], "saturated_share": acc.n_sat / n_live,
+            "tv_u": acc.tv, "tv_ref": jnp.asarray(cases.tv_ref, per_run.dtype),
+            "max_abs_e1_after": acc.max_e1_after if st.cfg.n_steps * st.cfg.h > st.cfg.transient
+            else jnp.full_like(per_run, jnp.nan)}  # no sample after the transient
+    return loss_mod.aggregate(per_run, st.lc) + width, runs
 
 
 _value_and_grad = jax.jit(jax.value_and_grad(objective_loss, argnums=1, has_aux=True), static_argnums=0)
 _value = jax.jit(objective_loss, static_argnums=0)
+_evaluate = jax.jit(evaluate, static_argnums=0)
 
 
 def _population(st: Static, U, *args):
@@ -135,34 +119,33 @@ _population_value = jax.jit(_population, static_argnums=0)
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Objective:
-    """The loss of u (unconstrained parameter vector) over one batch; compiled once per Static."""
+    """The loss of u (unconstrained parameter vector) around one start; compiled once per Static."""
 
     static: Static
     base: Any  # controller params pytree (frozen entries)
-    plants: Any
-    refs: Any
     spec: FunnelParams
     phiinf_start: np.ndarray  # (4,) φ∞ of the start point (normalisation, width penalty)
-    sensors: Any = None  # stacked SensorParams of the batch (own noise seed per run), None if ideal
 
-    def __post_init__(self):
-        # data-parallel: the batch of (plant, reference, sensor) is sharded over every device of
-        # every process; XLA partitions the vmapped loss and all-reduces the gradient
-        for name in ("plants", "refs", "sensors"):
-            object.__setattr__(self, name, shard_batch(getattr(self, name)))
+    def _args(self, cases):
+        return (self.base, shard_batch(cases), self.spec, jnp.asarray(self.phiinf_start))
 
-    def _args(self):
-        return (self.base, self.plants, self.refs, self.spec, jnp.asarray(self.phiinf_start), self.sensors)
+    def value_and_grad(self, u, cases):
+        return _value_and_grad(self.static, u, *self._args(cases))
 
-    def value_and_grad(self, u):
-        return _value_and_grad(self.static, u, *self._args())
+    def value(self, u, cases):
+        return _value(self.static, u, *self._args(cases))
 
-    def value(self, u):
-        return _value(self.static, u, *self._args())
+    def population_value(self, U, cases):
+        """Loss of each row of U (P, n), all in one vmapped rollout (CMA-ES)."""
+        return _population_value(self.static, U, *self._args(cases))
 
-    def population_value(self, U):
-        """Loss of each row of U (P, n), all in one vmapped rollout (for CMA-ES)."""
-        return _population_value(self.static, U, *self._args())
+    def evaluate(self, u, cases):
+        """(loss, per-run figures as NumPy arrays)."""
+        val, runs = _evaluate(self.static, u, *self._args(cases))
+        return float(val), {k: np.asarray(v) for k, v in runs.items()}
+
+    def params(self, u):
+        return self.static.space.apply(jnp.asarray(u), self.base)
 
 
 def start_phiinf(params, spec: FunnelParams) -> np.ndarray:
@@ -172,15 +155,12 @@ def start_phiinf(params, spec: FunnelParams) -> np.ndarray:
     return p
 
 
-def make_objective(s, base, gain_form: str, plants, refs, spec: FunnelParams) -> Objective:
-    """The objective of a validated job (``config.Setup``) around the start ``base``."""
-    c = s.cfg
-    cfg = narrow(s.preset.sim.replace(horizon=float(c.horizon), gain_form=gain_form, record=False, remat=False),
-                 plants, refs)  # terms zero in every training run left out (same bits)
-    seg = int(round(c.truncate / cfg.h)) if c.truncate else c.segment
-    st = Static(s.space, cfg, s.lc, seg, bool(c.truncate))
-    return Objective(st, base, plants, refs, spec, start_phiinf(base, spec),
-                     batch_sensors(s.preset, cfg, len(jax.tree_util.tree_leaves(refs)[0])))
+def make_objective(space: ParamSpace, cfg: SimConfig, lc: loss_mod.LossConfig, base, spec: FunnelParams,
+                   segment: int = 0, truncate: bool = False) -> Objective:
+    """The objective around the start ``base``; ``cfg`` carries the static structure (horizon, gain
+    form, plant terms: ``data.structure``)."""
+    cfg = cfg.replace(record=False, remat=False)
+    return Objective(Static(space, cfg, lc, int(segment), bool(truncate)), base, spec, start_phiinf(base, spec))
 
 
 def shard_batch(tree):
@@ -193,13 +173,3 @@ def shard_batch(tree):
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     return place(tree, NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), PartitionSpec("batch")))
-
-
-TRAIN_NOISE, HOLDOUT_NOISE = 0, 1_000_000  # noise seeds: run indices of the training / held-out runs
-
-
-def batch_sensors(preset, cfg, n: int, first: int = TRAIN_NOISE):
-    """Stacked SensorParams of ``n`` runs (noise seeds of runs first..first+n−1), None if ideal."""
-    if cfg.sensor.ideal:
-        return None
-    return run_sensors(preset.sensor_params(), np.arange(first, first + n))
