@@ -1,15 +1,18 @@
-"""Optimisers: optax Adam on the gradient, and the CMA-ES baseline on the same objective.
+"""Optimisers: optax Adam on the gradient, and CMA-ES on values, both on fresh minibatches.
 
-Adam: ``zero_nans`` → ``clip_by_global_norm`` → ``adam(schedule)``; the schedule is
-cosine decay to 10 % of the rate over the planned steps (or constant). Early stop when the
-loss has not improved by a relative ``min_delta`` for ``patience`` steps. The state
-(step, u, optimiser state, best point, history) is a plain dict of arrays so that a
-checkpoint restores it exactly and a resumed run is bit-identical to an uninterrupted one.
+Adam: ``zero_nans`` → ``clip_by_global_norm`` → ``adam(schedule)``; the schedule is cosine
+decay to 10 % of the rate over the planned steps (or constant). Step s sees minibatch s of
+the training stream (``value_and_grad(u, s)``). Every ``val_every`` steps (and after the last)
+the current point goes to ``validate(where, u)``, which scores it on the validation set and
+says whether it is the best validated point so far; Adam stops early after ``patience``
+validations without a new best. The state (step, u, optimiser state, history) is a plain
+dict of arrays so that a checkpoint restores it exactly and a resumed run is bit-identical.
 
-CMA-ES (``cmaes`` package, ask/tell, NumPy): each asked population is scored in one
-vmapped rollout over the same batch. Its budget is counted in rollouts: a generation of
-P candidates on a batch of B costs P·B rollouts, one Adam step costs B (forward and
-backward), so "the same number of rollouts" means steps = generations·P.
+CMA-ES (``cmaes`` package, ask/tell, NumPy): generation g scores its whole population in one
+vmapped rollout on minibatch g (common random numbers: every candidate sees the same cases).
+Every ``val_every`` generations (and after the last) its mean and the generation's best go to
+``validate``. Its budget is counted in rollouts: a generation of P candidates on a batch of B
+costs P·B forward rollouts, one Adam step costs B forward and backward.
 """
 from __future__ import annotations
 
@@ -31,8 +34,8 @@ class AdamConfig:
     lr: float = 0.02  # in u units: log-units for positive parameters (≈ 2 % per step)
     schedule: str = "cosine"  # "cosine" | "constant"
     clip: float = 1.0  # global gradient-norm clip
-    patience: int = 40  # early stop after this many steps without improvement (0 = never)
-    min_delta: float = 1e-4  # relative improvement that counts
+    patience: int = 5  # early stop after this many validations without a new best (0 = never)
+    val_every: int = 10  # steps between validations
 
 
 def make_optimizer(c: AdamConfig) -> optax.GradientTransformation:
@@ -48,13 +51,16 @@ def make_optimizer(c: AdamConfig) -> optax.GradientTransformation:
 def init_state(u0, c: AdamConfig) -> dict:
     opt = make_optimizer(c)
     u0 = jnp.asarray(u0)
-    return {"step": 0, "u": u0, "opt": opt.init(u0), "best_u": u0, "best_loss": math.inf,
-            "since_best": 0, "history": [], "elapsed": 0.0, "stopped": ""}
+    return {"step": 0, "u": u0, "opt": opt.init(u0), "since_best": 0, "history": [], "elapsed": 0.0,
+            "stopped": ""}
+
+
+META = ("step", "since_best", "history", "elapsed", "stopped")  # the JSON part of an Adam state
 
 
 def state_to_arrays(s: dict) -> dict:
     leaves = jax.tree_util.tree_leaves(s["opt"])
-    out = {"u": np.asarray(s["u"]), "best_u": np.asarray(s["best_u"])}
+    out = {"u": np.asarray(s["u"])}
     out.update({f"opt_{i}": np.asarray(l) for i, l in enumerate(leaves)})
     return out
 
@@ -65,7 +71,6 @@ def state_from_arrays(arrays: dict, meta: dict, c: AdamConfig) -> dict:
     leaves, treedef = jax.tree_util.tree_flatten(template)
     new = [jnp.asarray(arrays[f"opt_{i}"], dtype=jnp.asarray(l).dtype) for i, l in enumerate(leaves)]
     return {"step": int(meta["step"]), "u": u, "opt": jax.tree_util.tree_unflatten(treedef, new),
-            "best_u": jnp.asarray(arrays["best_u"]), "best_loss": float(meta["best_loss"]),
             "since_best": int(meta["since_best"]), "history": list(meta["history"]),
             "elapsed": float(meta["elapsed"]), "stopped": str(meta.get("stopped", ""))}
 
@@ -83,44 +88,45 @@ def _update_fn(c: AdamConfig):
     return update
 
 
-def run_adam(value_and_grad: Callable, s: dict, c: AdamConfig, stop_after: Optional[int] = None,
-             on_step: Optional[Callable] = None, checkpoint: Optional[Callable] = None,
-             checkpoint_every: int = 10) -> dict:
+def run_adam(value_and_grad: Callable, s: dict, c: AdamConfig, validate: Optional[Callable] = None,
+             stop_after: Optional[int] = None, on_step: Optional[Callable] = None,
+             checkpoint: Optional[Callable] = None, checkpoint_every: int = 10) -> dict:
     """Adam from state s until c.steps, early stop, or ``stop_after`` steps in this call.
 
-    value_and_grad(u) -> ((loss, parts), grad). The loss recorded at step i is that of the
-    point *before* update i, so the best point is always one whose loss was measured.
-    """
+    value_and_grad(u, step) -> ((loss, parts), grad) on that step's minibatch. The loss
+    recorded at step i is that of the point *before* update i. ``validate(where, u) -> bool``
+    (True: a new best validated point) runs after every ``c.val_every`` updates and after the
+    last one; a checkpoint is written after each validation (and every ``checkpoint_every``)."""
     update = _update_fn(c)
     done_here = 0
     t_start = time.perf_counter() - s["elapsed"]
     while s["step"] < c.steps and not s["stopped"]:
         if stop_after is not None and done_here >= stop_after:
             break
-        (loss, parts), g = value_and_grad(s["u"])
+        (loss, parts), g = value_and_grad(s["u"], s["step"])
         loss = float(loss)
         gnorm = float(jnp.sqrt(jnp.sum(jnp.where(jnp.isfinite(g), g, 0.0) ** 2)))
         finite = bool(jnp.all(jnp.isfinite(g))) and math.isfinite(loss)
         rec = {"step": s["step"], "loss": loss, **{k: float(v) for k, v in parts.items()},
                "grad_norm": gnorm, "grad_finite": finite}
-        if math.isfinite(loss) and loss < s["best_loss"] * (1.0 - c.min_delta) - 1e-300:
-            s["best_loss"], s["best_u"], s["since_best"] = loss, s["u"], 0
-        elif math.isfinite(loss) and loss < s["best_loss"]:
-            s["best_loss"], s["best_u"] = loss, s["u"]
-            s["since_best"] += 1
-        else:
-            s["since_best"] += 1
         s["u"], s["opt"] = update(s["u"], s["opt"], g)
         s["step"] += 1
         done_here += 1
+        validated = False
+        if validate is not None and (s["step"] % c.val_every == 0 or s["step"] >= c.steps):
+            validated = True
+            if validate(f"adam:{s['step']}", np.asarray(s["u"])):
+                s["since_best"] = 0
+            else:
+                s["since_best"] += 1
+            if c.patience and s["since_best"] >= c.patience:
+                s["stopped"] = f"early stop: no better validated point in {c.patience} validations"
         s["elapsed"] = time.perf_counter() - t_start
         rec["wall_s"] = s["elapsed"]
         s["history"].append(rec)
-        if c.patience and s["since_best"] >= c.patience:
-            s["stopped"] = f"early stop: no improvement for {c.patience} steps"
         if on_step:
             on_step(rec)
-        if checkpoint and (s["step"] % checkpoint_every == 0 or s["step"] >= c.steps or s["stopped"]):
+        if checkpoint and (validated or s["step"] % checkpoint_every == 0 or s["step"] >= c.steps or s["stopped"]):
             checkpoint(s)
     return s
 
@@ -131,12 +137,13 @@ def cmaes_generations(adam_steps: int, popsize: int) -> int:
 
 
 def run_cmaes(population_value: Callable, u0: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-              sigma: float, popsize: int, generations: int, seed: int,
-              on_gen: Optional[Callable] = None) -> dict:
-    """CMA-ES over u within [lower, upper]; each population scored in one vmapped call.
+              sigma: float, popsize: int, generations: int, seed: int, validate: Optional[Callable] = None,
+              val_every: int = 10, on_gen: Optional[Callable] = None, prefix: str = "cmaes") -> dict:
+    """CMA-ES over u within [lower, upper]; generation g scored by ``population_value(U, g)``.
 
-    Non-finite scores count as +inf-like (1e30): a NaN never looks good (SPEC §8).
-    """
+    Non-finite scores count as +inf-like (1e30): a NaN never looks good (SPEC §8). Returns
+    the history and the best candidate by training value (for reports); the selection is
+    ``validate``'s (its mean and generation-best every ``val_every`` generations)."""
     from cmaes import CMA
 
     lo = np.asarray(lower, float)
@@ -149,15 +156,18 @@ def run_cmaes(population_value: Callable, u0: np.ndarray, lower: np.ndarray, upp
     t0 = time.perf_counter()
     for g in range(generations):
         X = np.stack([es.ask() for _ in range(es.population_size)])
-        vals = np.asarray(population_value(jnp.asarray(X)), float)
+        vals = np.asarray(population_value(jnp.asarray(X), g), float)
         vals = np.where(np.isfinite(vals), vals, 1e30)
         es.tell(list(zip(X, vals)))
         i = int(np.argmin(vals))
         if vals[i] < best:
             best, best_u = float(vals[i]), X[i].copy()
-        rec = {"generation": g, "best_loss": best, "gen_best": float(vals[i]),
-               "gen_median": float(np.median(vals)), "wall_s": time.perf_counter() - t0}
+        rec = {"generation": g, "gen_best": float(vals[i]), "gen_median": float(np.median(vals)),
+               "wall_s": time.perf_counter() - t0}
+        if validate is not None and ((g + 1) % val_every == 0 or g + 1 == generations):
+            validate(f"{prefix}:{g + 1}:mean", np.asarray(es.mean, float))
+            validate(f"{prefix}:{g + 1}:best", X[i].copy())
         hist.append(rec)
         if on_gen:
             on_gen(rec)
-    return {"u": best_u, "loss": best, "history": hist}
+    return {"u": best_u, "loss": best, "history": hist, "mean": np.asarray(es.mean, float).tolist()}
