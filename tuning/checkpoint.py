@@ -1,8 +1,9 @@
 """Checkpoints of a tuning job: ``DIR/checkpoint.npz``, written atomically (temp file + rename).
 
-A checkpoint holds the optimiser state as arrays (``optimize.state_to_arrays``) and one JSON
-entry ``meta``: the configuration fingerprint, the chosen start and the scalar state
-(step, best loss, history, ...). ``restore`` reads one back for ``--resume`` and refuses,
+A checkpoint holds Adam's state as arrays (``optimize.state_to_arrays``) and one JSON entry
+``meta``: the configuration fingerprint, the engine's state (start record, validations, the
+best validated point, rollouts spent, finished CMA-ES stages) and Adam's scalar state (step,
+history, ...). ``restore`` reads one back for ``--resume`` and refuses,
 with one line naming the file and what is wrong, a file that is not a readable ``.npz``
 (truncated, another format), one that is not an ``anfc-tune`` checkpoint, one written by
 another configuration, and one whose arrays do not fit this configuration. Nothing is
@@ -22,15 +23,15 @@ from . import optimize
 from .config import first_difference, lookup
 
 NAME = "checkpoint.npz"
-META_KEYS = ("fingerprint", "start", "step", "best_loss", "since_best", "history", "elapsed", "stopped")
+META_KEYS = ("fingerprint", "engine", *optimize.META)
 
 
 def path_in(out: str) -> str:
     return os.path.join(out, NAME)
 
 
-def save(path: str, fp: dict, start: dict, state: dict) -> None:
-    meta = {"fingerprint": fp, "start": start, **{k: state[k] for k in META_KEYS[2:]}}
+def save(path: str, fp: dict, engine_state: dict, state: dict) -> None:
+    meta = {"fingerprint": fp, "engine": engine_state, **{k: state[k] for k in optimize.META}}
     arrays = optimize.state_to_arrays(state)
     arrays["meta"] = np.array(json.dumps(meta, default=float))
     io.write_npz(path, **arrays)
@@ -88,17 +89,18 @@ def _state(path: str, arrays: dict, meta: dict, adam: optimize.AdamConfig, size:
 
 
 def restore(path: str, fp: dict, adam: optimize.AdamConfig, size: int, starts) -> tuple[dict, dict]:
-    """(start record, optimiser state) of the checkpoint at ``path`` for a job with fingerprint
-    ``fp``, ``size`` tuned entries and start candidates ``starts``; ValueError if it cannot be
-    resumed here."""
+    """(engine state, Adam state) of the checkpoint at ``path`` for a job with fingerprint
+    ``fp``, ``size`` tuned entries and start candidate names ``starts``; ValueError if it cannot
+    be resumed here."""
     arrays, meta = load(path)
     d = first_difference(meta["fingerprint"], fp) if isinstance(meta["fingerprint"], dict) else "fingerprint"
     if d:
         raise ValueError(f"--resume: checkpoint {path!r} was written by a different configuration: "
                          f"{d} = {lookup(meta['fingerprint'], d)!r} there, {lookup(fp, d)!r} now; "
                          f"resume with the same options or choose another --out")
-    start = meta["start"]
+    eng = meta["engine"]
+    start = eng.get("start") if isinstance(eng, dict) else None
     if not isinstance(start, dict) or start.get("name") not in starts or len(start.get("u0", ())) != size:
         raise ValueError(f"--resume: checkpoint {path!r} has a start record that does not fit this "
                          f"configuration (start {str(start)[:80]!r})")
-    return start, _state(path, arrays, meta, adam, size)
+    return eng, _state(path, arrays, meta, adam, size)

@@ -43,46 +43,65 @@ def _float(s):
     return v
 
 
+def _opt_float(s):
+    return None if s in ("", "none") else _float(s)
+
+
 def build_parser() -> argparse.ArgumentParser:
     d = TuneConfig()
-    p = cliutil.Parser(prog=PROG, description="Tune ANFC/ANC/PID parameters by gradient descent through the "
-                                       "differentiable closed loop (optax), with a CMA-ES baseline.")
+    p = cliutil.Parser(prog=PROG, description="Tune ANFC/ANC/PID parameters for the preset's servo: a "
+                       "model-based start, gradient descent through the differentiable closed loop (optax) on "
+                       "fresh minibatches of cases scaled to the servo, a validation gate with constraints "
+                       "(no divergence, funnels, saturation, effort). docs/tuning.md")
     a = p.add_argument
     a("--preset", default=d.preset, help="preset name or TOML path (default: %(default)s)")
     a("--controller", default=d.controller, help=f"{' | '.join(controllers.names())} (default: %(default)s)")
     a("--params", default=None, help="comma list of tuned parameters, e.g. k,lam,phiinf2 (default: "
                                      + "; ".join(f"{k} {v}" for k, v in DEFAULT_PARAMS.items()) + ")")
     a("--bounds", default="", help="NAME=LO:HI,... bounds of tuned parameters (default: wide, see docs)")
-    a("--steps", type=_int, default=d.steps, help="optimiser steps (default: %(default)s)")
-    a("--batch", type=_int, default=d.batch, help="(reference, plant draw) pairs per step (default: %(default)s)")
+    a("--steps", type=_int, default=d.steps, help="Adam steps (default: %(default)s)")
+    a("--batch", type=_int, default=d.batch, help="cases per minibatch, fresh at every step (default: %(default)s)")
     a("--out", required=True, help="output directory")
     a("--resume", action="store_true", help="continue from DIR/checkpoint.npz (same options required)")
     a("--overwrite", action="store_true", help="start again in a DIR that already has a checkpoint")
     a("--stop-after", type=_int, default=None, help="stop after this many steps in this invocation")
     a("--horizon", type=_float, default=d.horizon, help="training horizon in s (default: %(default)s)")
+    a("--data", default=d.data, help="fresh (a new minibatch every step) | fixed (the same one; default: %(default)s)")
+    a("--families", default=d.families, help="reference families of the cases (default: all)")
+    a("--plants", default=d.plants, help="plant draws of the cases (default: all)")
+    a("--plant-variation", type=_float, default=d.plant_variation, help="%% of the perturbed draws (default: %(default)s)")
+    a("--val-n", type=_int, default=d.val_n, help="validation cases (default: %(default)s)")
+    a("--val-horizon", type=_opt_float, default=None, help="validation horizon in s (default: the preset's)")
+    a("--val-every", type=_int, default=d.val_every, help="steps between validations (default: %(default)s)")
+    a("--constraints", default=d.constraints,
+      help="diverged=0,f1=0.02,inner=0.02,saturation=0.001,effort=1.5,ref_effort=3 (limits of the selection)")
     a("--lr", type=_float, default=None, help="Adam learning rate in log-units (default: "
                                              + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_LR.items()) + ")")
     a("--schedule", default=d.schedule, help="cosine | constant (default: %(default)s)")
     a("--clip", type=_float, default=d.clip, help="gradient global-norm clip (default: %(default)s)")
-    a("--patience", type=_int, default=d.patience, help="early stop after N steps without improvement (0 = off)")
-    a("--seed", type=_int, default=d.seed, help="seed of the batch, plant draws and CMA-ES (default: %(default)s)")
+    a("--patience", type=_int, default=d.patience,
+      help="early stop after N validations without a better point (0 = off; default: %(default)s)")
+    a("--seed", type=_int, default=d.seed, help="seed of the cases and CMA-ES (default: %(default)s)")
     a("--dtype", default=d.dtype, help="float64 | float32 (default: %(default)s)")
-    a("--init", default=d.init, help="auto | start | cascade (default: %(default)s)")
-    a("--global", dest="global_stage", default=d.global_stage, help="none | cmaes: global stage before Adam")
+    a("--init", default=d.init, help="auto (the best validated of the preset and the model-based starts) | start "
+                                     "(the preset) | model (default: %(default)s)")
+    a("--global", dest="global_stage", default=d.global_stage,
+      help="auto (CMA-ES when the start diverges or saturates) | none | cmaes (default: %(default)s)")
     a("--global-generations", type=_int, default=d.global_generations)
-    a("--optimizer", default=d.optimizer, help="adam | cmaes (CMA-ES at the same number of rollouts)")
+    a("--optimizer", default=d.optimizer, help="adam | cmaes (at Adam's rollouts) | both (half each; default: "
+                                               "%(default)s)")
     a("--popsize", type=_int, default=d.popsize, help="CMA-ES population (default: %(default)s)")
     a("--cmaes-sigma", type=_float, default=d.cmaes_sigma, help="CMA-ES step in log-units (default: %(default)s)")
-    a("--weights", default=d.weights, help="barrier=10,track=1,effort=1e-3,smooth=1e-3,diverged=100,width=1")
+    a("--weights", default=d.weights, help="barrier=10,track=1,effort=1e-3,smooth=1e-3,chatter=1,saturation=10,"
+                                           "budget=10,diverged=100,width=1")
     a("--tracking", default=d.tracking, help="rms | iae (default: %(default)s)")
     a("--aggregate", default=d.aggregate, help="mean | cvar | worst over the batch (default: %(default)s)")
     a("--cvar-alpha", type=_float, default=d.cvar_alpha)
-    a("--perturb", type=_float, default=d.perturb, help="± fraction of the plant draws (default: %(default)s)")
     a("--segment", type=_int, default=d.segment, help="two-level checkpoint segment in samples (0 = off)")
     a("--truncate", type=_float, default=d.truncate, help="truncated-backprop window in s (0 = off)")
     a("--checkpoint-every", type=_int, default=d.checkpoint_every)
     a("--holdout", type=_int, default=d.holdout, help="held-out runs (default: %(default)s)")
-    a("--holdout-horizon", type=_float, default=d.holdout_horizon)
+    a("--holdout-horizon", type=_opt_float, default=None, help="s (default: the preset's horizon)")
     a("--baseline", action="store_true", help="also run CMA-ES at the same number of rollouts and report it")
     a("--tighten", action="store_true", help="then shrink phiinf1 while held-out violations stay <= 1 %%")
     a("--tighten-factor", type=_float, default=d.tighten_factor)

@@ -13,28 +13,37 @@ from anfc_jax.sim import controllers  # noqa: E402
 from .loss import PARTS  # noqa: E402
 
 
-def loss_curve(history: list, baseline: dict | None, path: str, batch: int) -> None:
-    """Loss and its parts against rollouts (steps × batch); CMA-ES best-so-far if run."""
+def loss_curve(history: list, validations: list, baseline: dict | None, path: str, batch: int) -> None:
+    """Training loss (each step on its own fresh minibatch) and its parts against rollouts
+    (steps × batch); the validation loss of every validated Adam iterate (circles, filled where
+    the constraints are met); CMA-ES generation best if a baseline ran."""
     fig, ax = plt.subplots(figsize=(7, 4.2))
+    pos = lambda v: np.where(np.isfinite(v) & (v > 0), v, np.nan)  # a log axis takes neither 0 nor inf
     if history:
         x = (np.array([h["step"] for h in history]) + 1) * batch
-        loss = np.array([h["loss"] for h in history], float)
-        ax.plot(x, np.where(np.isfinite(loss) & (loss > 0), loss, np.nan), "k-", lw=2, label="loss")
+        ax.plot(x, pos(np.array([h["loss"] for h in history], float)), "k-", lw=1.5, label="training loss")
         for p in PARTS:
             if p in history[0]:
-                v = np.array([h[p] for h in history], float)
-                v = np.where(np.isfinite(v) & (v > 0), v, np.nan)  # a log axis takes neither 0 nor inf
+                v = pos(np.array([h[p] for h in history], float))
                 if np.any(v > 0):
-                    ax.plot(x, v, lw=1, label=p)
+                    ax.plot(x, v, lw=0.8, label=p)
+    val = [v for v in validations if v["where"].startswith(("adam:", "start:"))]
+    if val:
+        xs = np.array([0 if v["where"].startswith("start") else int(v["where"].split(":")[1]) for v in val]) * batch
+        ys = pos(np.array([v["summary"]["loss"] if v["summary"]["loss"] is not None else np.nan for v in val], float))
+        ok = np.array([v["verdict"]["feasible"] for v in val])
+        ax.plot(xs, ys, "b-", lw=1, alpha=0.5)
+        ax.plot(xs[ok], ys[ok], "bo", ms=5, label="validation (constraints met)")
+        ax.plot(xs[~ok], ys[~ok], "bo", mfc="none", ms=5, label="validation (violated)")
     if baseline:
         hb = baseline["history"]
         xb = (np.array([h["generation"] for h in hb]) + 1) * baseline["popsize"] * batch
-        ax.plot(xb, [h["best_loss"] for h in hb], "r--", lw=2, label="CMA-ES best so far")
+        ax.plot(xb, pos(np.array([h["gen_best"] for h in hb], float)), "r--", lw=1.5, label="CMA-ES generation best")
     ax.set_yscale("log")
-    ax.set_xlabel("rollouts")
+    ax.set_xlabel("training rollouts")
     ax.set_ylabel("loss")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     io.save_figure(fig, path, dpi=110)
     plt.close(fig)
@@ -66,7 +75,7 @@ def before_after(before: dict, after: dict, controller: str, path: str, names=("
         ax.axhline(1.0, color="k", lw=1)
         ax.set_ylim(1e-4, 3)
         ma = a["metrics"]
-        ax.set_title(f"{case} after: viol/surface {np.round(ma['violation_rate_per_surface'], 4).tolist()}",
+        ax.set_title(f"{case} after: viol/surface {np.round(ma['violation_share_per_surface'], 4).tolist()}",
                      fontsize=9)
         ax.set_xlabel("t (s)")
         ax.legend(fontsize=7, loc="lower right", ncol=2)
