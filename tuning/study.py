@@ -3,10 +3,12 @@ set, score all tuned controllers on one held-out set, report paired differences.
 
 Pipeline (see docs/study.md): validate everything before writing → ``DIR/study_config.json``
 (the resolved configuration; a resumed study must match it) → per controller, in registry
-order, ``study_tune.tune_controller`` (start point, measured costs, Adam and CMA-ES on half
-the budget each, the better one kept) → ``study_eval.run`` (held-out chunks) →
-``study_report.write_all`` (study.json, summary.md, figures). Every stage is checkpointed;
-a fresh study refuses a folder that holds results.
+order, the start phase of ``anfc-tune``'s engine (``study_tune.prepare_controller``: start
+choice on the validation set, global stage if needed, measured costs, the plan) → per
+controller ``study_tune.tune_controller`` (Adam and CMA-ES on half of the rest each, the best
+validated point kept) → ``study_eval.run`` (held-out chunks) → ``study_report.write_all``
+(study.json, summary.md, figures). Every stage is checkpointed; a fresh study refuses a folder
+that holds results.
 """
 from __future__ import annotations
 
@@ -18,18 +20,16 @@ from typing import Callable, Optional
 
 from anfc_jax import io
 from anfc_jax.config import presets
-from anfc_jax.experiments import families, plant_draws
+from anfc_jax.experiments import plant_draws
 from anfc_jax.sim import controllers
 
 from . import study_budget, study_eval, study_report, study_tune
 
 CONFIG = "study_config.json"
-# training set: one case per (family, plant kind) pair with 5 families × 4 kinds
-DEFAULT_BATCH = len(families.FAMILIES) * len(plant_draws.PLANT_KINDS)
 DEFAULT_ROLLOUTS = 60_000  # per controller; sized so a full study fits 45 min on 2 cores (docs/study.md)
-QUICK_ROLLOUTS = 300
-QUICK = {"train_batch": 5, "train_horizon": 0.5, "heldout_horizon": 2.0, "transient": 0.5, "popsize": 4,
-         "repeats": 1, "checkpoint_every": 2}
+QUICK_ROLLOUTS = 400
+QUICK = {"train_batch": 4, "train_horizon": 0.5, "val_n": 4, "val_horizon": 1.0, "heldout_horizon": 2.0,
+         "transient": 0.5, "popsize": 4, "repeats": 1, "checkpoint_every": 2}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,12 +39,13 @@ class StudyConfig:
     budget: Optional[float] = None  # None: DEFAULT_ROLLOUTS (QUICK_ROLLOUTS with --quick) rollouts
     preset: str = "default"
     seed: int = 0
-    train_batch: int = DEFAULT_BATCH
-    train_horizon: float = 4.0  # s
+    train_batch: int = 16  # cases per training minibatch (fresh every step)
+    train_horizon: float = 6.0  # s
+    val_n: int = 64  # validation cases
+    val_horizon: Optional[float] = None  # s; None = the held-out horizon
     heldout_horizon: Optional[float] = None  # s; None = the preset's
     transient: Optional[float] = None  # s; None = the preset's, capped at horizon/2
     variation_pct: float = 20.0
-    lr: float = 0.03
     popsize: int = 16
     sigma: float = 0.5
     repeats: int = 3
@@ -75,30 +76,34 @@ def validate(c: StudyConfig):
     """(config, preset, budget, held-out spec); ValueError naming the field before anything is written."""
     _int("n", c.n)
     _int("seed", c.seed, 0)
-    for name in ("train_batch", "popsize", "repeats", "checkpoint_every"):
+    for name in ("train_batch", "val_n", "popsize", "repeats", "checkpoint_every"):
         _int(name.replace("_", "-"), getattr(c, name))
     if c.popsize < 2:
         raise ValueError(f"--popsize must be >= 2 (CMA-ES), got {c.popsize}")
-    for name in ("train_horizon", "lr", "sigma"):
+    for name in ("train_horizon", "sigma"):
         _pos(name.replace("_", "-"), getattr(c, name))
-    if c.heldout_horizon is not None:
-        _pos("heldout-horizon", c.heldout_horizon)
+    for name in ("heldout_horizon", "val_horizon"):
+        if getattr(c, name) is not None:
+            _pos(name.replace("_", "-"), getattr(c, name))
     for ctl, rho in c.grad_cost_ratio:
         controllers.check(ctl, "--grad-cost-ratio: controller")
         _pos(f"grad-cost-ratio {ctl}", rho)
     plant_draws.check_variation(c.variation_pct)
     budget = study_budget.Budget(c.budget_unit, c.budget).validate()
-    if budget.unit == "rollouts":  # a lower bound before anything is measured: ρ >= 1, two starts
-        need = 2 * c.train_batch + 2 * max(c.train_batch, c.popsize * c.train_batch)
-        if budget.amount < need:
-            raise ValueError(f"--budget-rollouts {budget.amount:g} is too small for a training batch of "
-                             f"{c.train_batch} and a CMA-ES population of {c.popsize}: give at least {need}")
     pre = presets.load(c.preset).validate()
     horizon = float(pre.sim.horizon if c.heldout_horizon is None else c.heldout_horizon)
+    val_h = float(horizon if c.val_horizon is None else c.val_horizon)
+    if budget.unit == "rollouts":  # a lower bound before anything is measured: ρ >= 1, three validations
+        val_cost = c.val_n * val_h / c.train_horizon
+        need = math.ceil(3 * val_cost + 2 * (c.popsize * c.train_batch + 2 * val_cost))
+        if budget.amount < need:
+            raise ValueError(f"--budget-rollouts {budget.amount:g} is too small for a training batch of "
+                             f"{c.train_batch}, {c.val_n} validation cases and a CMA-ES population of "
+                             f"{c.popsize}: give at least {need}")
     transient = min(pre.sim.transient, horizon / 2) if c.transient is None else float(c.transient)
     if not 0 <= transient < horizon:
         raise ValueError(f"transient must be in [0, held-out horizon {horizon:g}) s, got {transient!r}")
-    for what, h in (("train-horizon", c.train_horizon), ("heldout-horizon", horizon)):
+    for what, h in (("train-horizon", c.train_horizon), ("heldout-horizon", horizon), ("val-horizon", val_h)):
         if pre.sim.replace(horizon=float(h)).n_steps < 1:
             raise ValueError(f"--{what} must be at least one sample h = {pre.sim.h:g} s, got {h!r}")
     ho = study_eval.HeldOut(n=c.n, seed=c.seed + study_eval.HELDOUT_OFFSET, horizon=horizon, transient=transient,
@@ -106,16 +111,12 @@ def validate(c: StudyConfig):
     return pre, budget, ho
 
 
-def training_set(pre, c: StudyConfig):
-    """(stacked plants, stacked refs, spec funnel) of the training cases (seed = c.seed)."""
-    import numpy as np
-
-    idx = np.arange(c.train_batch)
-    fams = families.FAMILIES
-    refs, _ = families.generate(idx, fams, c.seed, float(c.train_horizon), float(pre.ramp))
-    plants, _ = plant_draws.generate(idx, plant_draws.PLANT_KINDS, pre.plant, float(c.variation_pct), c.seed,
-                                     float(c.train_horizon), n_families=len(fams))
-    return plant_draws.stack(plants), refs, pre.spec
+def tune_settings(c: StudyConfig, budget, ho) -> study_tune.TuneSettings:
+    return study_tune.TuneSettings(budget=budget, batch=c.train_batch, horizon=float(c.train_horizon), val_n=c.val_n,
+                                   val_horizon=float(ho.horizon if c.val_horizon is None else c.val_horizon),
+                                   popsize=c.popsize, sigma=c.sigma, seed=c.seed, variation_pct=float(c.variation_pct),
+                                   repeats=c.repeats, checkpoint_every=c.checkpoint_every,
+                                   grad_cost_ratio=dict(c.grad_cost_ratio))
 
 
 def config_record(c: StudyConfig, pre, ho) -> dict:
@@ -181,14 +182,11 @@ def run(c: StudyConfig, out: str, resume: bool = False, chunk: Optional[int] = N
 def _run_locked(c, out, pre, budget, ho, record, fresh, created, resume, chunk, progress, figures, log, hook):
     if fresh:
         io.write_json(os.path.join(out, CONFIG), record)
-    train = training_set(pre, c)
-    ts = study_tune.TuneSettings(budget=budget, lr=c.lr, popsize=c.popsize, sigma=c.sigma, seed=c.seed,
-                                 repeats=c.repeats, checkpoint_every=c.checkpoint_every,
-                                 grad_cost_ratio=dict(c.grad_cost_ratio))
+    ts = tune_settings(c, budget, ho)
     ctls = controllers.names()
     try:  # every controller's start and measured costs first: a budget too small stops here
         for ctl in ctls:
-            study_tune.prepare_controller(ctl, pre, train, c.train_horizon, ts, out, hook=hook, log=log)
+            study_tune.prepare_controller(ctl, pre, ts, out, hook=hook, log=log, progress=progress)
     except ValueError:
         if fresh:  # leave nothing behind for a study that never started
             _remove_fresh(out, created)
@@ -196,8 +194,7 @@ def _run_locked(c, out, pre, budget, ho, record, fresh, created, resume, chunk, 
     results = {}
     for ctl in ctls:
         log(f"tuning {ctl} ({budget.amount:g} {budget.unit})")
-        results[ctl] = study_tune.tune_controller(ctl, pre, train, c.train_horizon, ts, out, hook=hook,
-                                                  progress=progress, log=log)
+        results[ctl] = study_tune.tune_controller(ctl, pre, ts, out, hook=hook, progress=progress, log=log)
     tuned = {ctl: presets.load(os.path.join(out, f"tuned_{ctl}.toml")) for ctl in ctls}
     for ctl, tp in tuned.items():  # F1 is the specification: tuning must never move it
         if any(float(getattr(tp.spec, f)[0]) != float(getattr(pre.spec, f)[0]) for f in ("phi0", "phiinf", "a")):
@@ -205,6 +202,7 @@ def _run_locked(c, out, pre, budget, ho, record, fresh, created, resume, chunk, 
     log(f"held-out: N = {ho.n}, {ho.horizon:g} s")
     rows = study_eval.run(pre, tuned, ho, out, c.dtype, chunk, resume, progress, log)
     info = {"preset": pre.name, "n": c.n, "seed": c.seed, "heldout_seed": ho.seed, "train_batch": c.train_batch,
-            "train_horizon": c.train_horizon, "heldout_horizon": ho.horizon, "transient": ho.transient,
+            "train_horizon": c.train_horizon, "val_n": ts.val_n, "val_horizon": ts.val_horizon,
+            "heldout_horizon": ho.horizon, "transient": ho.transient,
             "dtype": c.dtype, "unit": budget.unit, "budget": budget.amount, "quick": c.quick}
     return study_report.write_all(out, info, ctls, results, rows, pre.spec, ho.transient, figures)

@@ -41,10 +41,11 @@ def register(subparsers) -> None:
     d = study_mod.StudyConfig()
     p = subparsers.add_parser(
         "study", help="tune ANFC, ANC and PID with the same budget, then paired held-out comparison",
-        description="Tune every registered controller with the same budget (Adam and CMA-ES, half each, "
-                    "the better kept) on the same training set, score all on one held-out set and report "
-                    "paired differences with bootstrap CIs. Writes DIR/study.json, summary.md, "
-                    "tuned_<ctl>.toml, pareto.png and cdf_max_e1.png (docs/study.md).")
+        description="Tune every registered controller with anfc-tune's engine at the same budget (start "
+                    "phase, then Adam and CMA-ES, half each, on fresh minibatches, the best validated point "
+                    "kept), score all on one held-out set and report paired differences with bootstrap CIs. "
+                    "Writes DIR/study.json, summary.md, tuned_<ctl>.toml, pareto.png and cdf_max_e1.png "
+                    "(docs/study.md).")
     a = p.add_argument
     a("--n", type=int, default=d.n, help=f"held-out cases (default {d.n})")
     g = p.add_mutually_exclusive_group()
@@ -59,8 +60,11 @@ def register(subparsers) -> None:
     a("--resume", action="store_true", help="continue the study stored in --out (same options)")
     a("--quick", action="store_true", help="tiny sizes (short horizons, small batch) for tests: < 3 min")
     a("--seed", type=int, default=d.seed, help="training seed; the held-out set uses another (default 0)")
-    a("--train-batch", type=int, default=d.train_batch, help=f"training cases (default {d.train_batch})")
+    a("--train-batch", type=int, default=d.train_batch,
+      help=f"cases per training minibatch, fresh every step (default {d.train_batch})")
     a("--train-horizon", type=_finite, default=d.train_horizon, help="s (default %(default)s)")
+    a("--val-n", type=int, default=d.val_n, help=f"validation cases (default {d.val_n})")
+    a("--val-horizon", type=_finite, default=None, help="validation horizon in s (default: the held-out one)")
     a("--horizon", type=_finite, default=None, help="held-out horizon in s (default: the preset's)")
     a("--popsize", type=int, default=d.popsize, help="CMA-ES population (default %(default)s)")
     a("--grad-cost-ratio", type=_ratios, default=(), metavar="CTL=RHO,...",
@@ -83,6 +87,7 @@ def config_from_args(args) -> study_mod.StudyConfig:
         unit, amount = "rollouts", None  # the default budget (smaller with --quick)
     return study_mod.StudyConfig(n=args.n, budget_unit=unit, budget=amount, preset=args.preset, seed=args.seed,
                                  train_batch=args.train_batch, train_horizon=args.train_horizon,
+                                 val_n=args.val_n, val_horizon=args.val_horizon,
                                  heldout_horizon=args.horizon, popsize=args.popsize,
                                  grad_cost_ratio=args.grad_cost_ratio, quick=args.quick, dtype=args.dtype)
 

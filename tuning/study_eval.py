@@ -1,9 +1,10 @@
 """Held-out stage of ``anfc study``: every tuned controller on one set of N new cases, run by
 the batch engine (chunked, sharded, resumable), then held-out statistics and paired tables.
 
-Case i of the held-out set is reference ``families.generate`` case i and plant draw
-``plant_draws.generate`` case i of the held-out seed (the training seed + HELDOUT_OFFSET), so
-no training case reappears. The chunks live in ``DIR/heldout/`` (``config.json``, ``parts/``,
+Case i of the held-out set is reference ``families.generate`` case i (scaled to the servo,
+``families.limits_of``) and plant draw ``plant_draws.generate`` case i of the held-out seed (the
+training seed + HELDOUT_OFFSET), so no training or validation case reappears; its sensor noise is
+run index i (the training and validation streams use disjoint indices, ``data.py``). The chunks live in ``DIR/heldout/`` (``config.json``, ``parts/``,
 ``runs.csv``), exactly as ``anfc compare`` stores them; ``--resume`` recomputes only the chunks
 that are missing.
 """
@@ -40,7 +41,7 @@ def loop_config(preset, sim):
     """The SimConfig of every closed loop the study runs, training and held-out alike.
 
     The sensor's structure is already in ``sim.sensor`` (derived from the preset's [sensor]
-    table); its numbers travel as a pytree (``make_study`` here, ``study_tune.objective``).
+    table); its numbers travel as a pytree (``make_study`` here, ``study_tune`` via the engine).
     """
     return sim.replace(sensor=preset.sim.sensor)
 
@@ -55,7 +56,8 @@ def sim_configs(base, tuned: dict, ho: HeldOut) -> dict:
 
 def cases(base, ho: HeldOut, idx):
     """(stacked refs, stacked plants, meta rows) of held-out case indices idx."""
-    refs, fams = families.generate(idx, ho.families, ho.seed, ho.horizon, ho.ramp)
+    lim = {"limits": families.limits_of(base)} if hasattr(families, "limits_of") else {}  # TODO(merge servo)
+    refs, fams = families.generate(idx, ho.families, ho.seed, ho.horizon, ho.ramp, **lim)
     plants, kinds = plant_draws.generate(idx, ho.plants, base.plant, ho.variation_pct, ho.seed, ho.horizon,
                                          n_families=len(ho.families))
     meta = [{"case": int(i), "family": f, "plant_kind": k} for i, f, k in zip(idx, fams, kinds)]

@@ -29,19 +29,23 @@ def _f(v, fmt="{:.4g}") -> str:
 
 def summary_markdown(info: dict, controllers, results: dict, heldout: dict, table: dict, used: dict) -> str:
     lines = ["# anfc study", "",
-             f"Preset `{info['preset']}`; training: {info['train_batch']} cases (reference families × plant "
-             f"draws, seed {info['seed']}), {info['train_horizon']:g} s; held-out: N = {info['n']} cases "
+             f"Preset `{info['preset']}`; training: fresh minibatches of {info['train_batch']} cases (reference "
+             f"families × plant draws × sensor noise, seed {info['seed']}), {info['train_horizon']:g} s; "
+             f"validation: {info['val_n']} cases, {info['val_horizon']:g} s; held-out: N = {info['n']} cases "
              f"(seed {info['heldout_seed']}), {info['heldout_horizon']:g} s, {info['dtype']}. Budget per "
-             f"controller: {info['budget']:g} {info['unit']}, half Adam and half CMA-ES after the start "
-             "evaluations; each controller keeps the optimiser with the lower training loss.", "",
+             f"controller: {info['budget']:g} {info['unit']}: the start phase (validations, the global stage if "
+             "the start diverges or saturates), then half Adam and half CMA-ES on fresh minibatches; each "
+             "controller keeps its best validated point (the anfc-tune engine's selection).", "",
              "## Tuning", "",
-             "| controller | start | chosen | train loss Adam | train loss CMA-ES | ρ = t(grad)/t(fwd) | "
-             "Adam steps | CMA-ES gens | rollouts used | seconds used |", "|" + "---|" * 10]
+             "| controller | start | selected | validation loss | constraints | ρ = t(grad)/t(fwd) | "
+             "Adam steps | CMA-ES gens | validations | rollouts used |", "|" + "---|" * 10]
     for c in controllers:
         r, b = results[c], results[c]["budget_used"]
-        lines.append(f"| {c.upper()} | {r['start']} | {r['optimizer']} | {_f(r['train_loss']['adam'])} | "
-                     f"{_f(r['train_loss']['cmaes'])} | {b['grad_cost_ratio']:.3g} | {b['adam']['steps']} | "
-                     f"{b['cmaes']['generations']} | {b['total_rollouts']:.4g} | {b['total_seconds']:.1f} |")
+        v = r["verdict"]
+        cons = "met" if v["feasible"] else "violates " + ", ".join(v["violated"])
+        lines.append(f"| {c.upper()} | {r['start']} | {r['selected']} | {_f(r['validation']['loss'])} | {cons} | "
+                     f"{b['grad_cost_ratio']:.3g} | {b['adam']['steps']} | {b['cmaes']['generations']} | "
+                     f"{b['validation']['validations']} | {b['total_rollouts']:.4g} |")
     lines += ["", "## Held-out results", "",
               "| controller | violation rate (runs) | violation share (samples) | max\\|e1\\| p50 (rad) | "
               "p95 (rad) | mean RMS e1 (rad) | mean TV(u) (N·m) | diverged |", "|" + "---|" * 8]

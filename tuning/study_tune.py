@@ -1,37 +1,41 @@
-"""Tuning stage of ``anfc study``: one controller, its start point, Adam and CMA-ES under the
-study's budget, checkpointed so that a killed study resumes where it stopped.
+"""Tuning stage of ``anfc study``: the ``anfc-tune`` engine (``engine.py``) run for one
+controller under the study's budget, checkpointed so that a killed study resumes where it
+stopped.
+
+Every controller gets the tuner's own defaults (its learning rate, its start candidates, its
+constraints) and the same budget, counted in forward-equivalent training rollouts
+(``study_budget``): the start phase (validations), the global stage when the start diverges or
+saturates, then the rest in two halves, Adam and CMA-ES from the same start, each validated;
+the best validated point of all of them is the controller's (the engine's selection).
 
 Files under ``DIR/tune/<ctl>/`` (each written atomically, in this order):
 
-    cost.json    start choice, measured costs (ρ = t(value_and_grad)/t(value)), the plan
-    adam.npz     Adam state every few steps (``optimize.state_to_arrays`` + meta)
-    cmaes.json   the CMA-ES result (re-run from its seed when missing: it is deterministic)
-    result.json  the chosen optimiser, training losses, budget used; DIR/tuned_<ctl>.toml
+    cost.json        the start record, the measured costs (ρ = t(value_and_grad)/t(value)), the plan
+    checkpoint.npz   the engine's state and Adam's (every few steps; ``checkpoint.py``)
+    result.json      where the selected point came from, its validation record, budget used;
+                     DIR/tuned_<ctl>.toml
 
-A resumed controller reuses ``cost.json`` (the measured ratio included), so the resumed
-study spends exactly the budget the first one planned and ends with the same numbers.
+A resumed controller reuses ``cost.json`` and the checkpoint, so the resumed study spends
+exactly the budget the first one planned and ends with the same numbers.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
-import sys
-from typing import Callable, Optional
+from typing import Callable
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax import io
 from anfc_jax.config import presets
 from anfc_jax.sim import controllers
 
-from . import cascade, optimize, problem, study_budget
+from . import checkpoint, evaluate, optimize, select, study_budget
+from .config import DEFAULT_LR, FALLBACK_LR
+from .engine import Engine, Settings
 from .loss import LossConfig
 from .space import DEFAULT_PARAMS, make_space
-from .study_eval import loop_config
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,85 +43,39 @@ class TuneSettings:
     """What every controller's tuning shares (one value for all: the comparison's fairness)."""
 
     budget: study_budget.Budget
-    lr: float = 0.03  # Adam rate in log-units, cosine decay to 10 %
+    batch: int = 16  # training minibatch (fresh per step / generation)
+    horizon: float = 6.0  # s, training horizon
+    val_n: int = 64
+    val_horizon: float = 20.0  # s
+    val_every: int = 10
     popsize: int = 16  # CMA-ES population
     sigma: float = 0.5  # CMA-ES initial step in log-units
-    seed: int = 0  # CMA-ES seed
+    seed: int = 0  # cases and CMA-ES
+    variation_pct: float = 20.0
     repeats: int = 3  # timed calls per cost measurement
     checkpoint_every: int = 10  # Adam steps between checkpoints
-    grad_cost_ratio: Optional[dict] = None  # {controller: ρ} charged instead of the measured ρ
+    grad_cost_ratio: dict = dataclasses.field(default_factory=dict)  # {controller: ρ} charged instead of measured
 
 
-def loss_config(controller: str) -> LossConfig:
-    """The tuning loss: barrier on F1 for all; a controller with funnels of its own (ANFC) also
-    pays the barrier of its inner funnels F2..F4."""
-    own = controllers.get(controller).own_funnel
-    return LossConfig().replace(surfaces=(1.0, 1.0, 1.0, 1.0) if own else (1.0, 0.0, 0.0, 0.0))
+def study_space(ctl: str, preset):
+    """The tuned entries of a controller: the tuning defaults, and for PID also the velocity and
+    acceleration feed-forward (a tuned PID is a real competitor)."""
+    params = DEFAULT_PARAMS.get(ctl)
+    if ctl == "pid":
+        params = params + ",kv,ka"
+    return make_space(ctl, params)
 
 
-def start_phiinf(params, spec) -> np.ndarray:
-    p = np.asarray(getattr(params, "phiinf", spec.phiinf), float).copy()
-    p[0] = float(np.asarray(spec.phiinf)[0])
-    return p
-
-
-def candidates(preset, controller: str) -> list:
-    """Start candidates (name, params, gain_form): the preset, plus the model-based cascade for
-    DSC designs. The same rule for every controller: the lowest training loss wins."""
-    out = [("preset", preset.params(controller), preset.sim.gain_form)]
-    if controllers.get(controller).dsc:
-        out.append(("cascade", cascade.cascade_params(preset, controller), "derived"))
-    return out
-
-
-def objective(space, preset, params, gain_form, train, horizon: float) -> problem.Objective:
-    plants, refs, spec = train
-    cfg = loop_config(preset, preset.sim.replace(horizon=float(horizon), gain_form=gain_form, record=False,
-                                                 remat=False))  # SENSOR: see study_eval.loop_config
-    st = problem.Static(space, cfg, loss_config(space.controller), 0, False)
-    sensors = problem.batch_sensors(preset, cfg, len(jax.tree_util.tree_leaves(refs)[0]))
-    return problem.Objective(st, params, plants, refs, spec, start_phiinf(params, spec), sensors)
-
-
-def choose_start(space, preset, train, horizon: float, log: Callable) -> tuple:
-    """(name, params, gain_form, objective, u0, scores, evaluated) of the best start candidate."""
-    scores, best = {}, None
-    for name, params, gf in candidates(preset, space.controller):
-        try:
-            u = space.encode(params)
-        except ValueError as exc:
-            log(f"  start {name}: skipped ({exc})")
-            continue
-        obj = objective(space, preset, params, gf, train, horizon)
-        val = float(obj.value(jnp.asarray(u))[0])
-        scores[name] = val if math.isfinite(val) else None
-        if math.isfinite(val) and (best is None or val < best[-1]):
-            best = (name, params, gf, obj, u, val)
-    if best is None:
-        raise ValueError(f"{space.controller}: no start candidate has a finite training loss ({scores})")
-    return (*best[:5], scores, len(scores))
-
-
-def to_preset(pre, controller: str, params, gain_form: str, name: str, desc: str):
-    """A complete preset whose ``controller`` section holds the tuned parameters (read back
-    through TOML, so the held-out runs use exactly what the file says)."""
-    entry = controllers.get(controller)
-    old = getattr(pre, entry.section)
-    if dataclasses.is_dataclass(old):  # DSC: DSCSpec fields that the parameter pytree carries
-        skip = () if entry.own_funnel else ("phi0", "phiinf", "a", "rec_eps", "rec_tau")
-        kw = {}
-        for f in dataclasses.fields(old):
-            if f.name in params._fields and f.name not in skip:
-                v = np.asarray(getattr(params, f.name), float)
-                kw[f.name] = float(v) if v.ndim == 0 else tuple(tuple(r) for r in v.tolist()) if v.ndim == 2 \
-                    else tuple(v.tolist())
-        new = {entry.section: dataclasses.replace(old, **kw),
-               "esn": dataclasses.replace(pre.esn, input_gain=float(np.asarray(params.esn.input_gain)),
-                                          leak=float(np.asarray(params.esn.leak)))}
-    else:  # a NamedTuple section (PID)
-        new = {entry.section: type(old)(**{f: float(np.asarray(getattr(params, f))) for f in old._fields})}
-    p = pre.replace(name=name, description=desc, sim=pre.sim.replace(gain_form=gain_form), **new)
-    return presets.from_toml(presets.to_toml(p), f"<tuned {controller}>")
+def settings(ctl: str, preset, ts: TuneSettings, adam_steps: int = 1, generations: int = 1) -> Settings:
+    """The engine's settings of one controller (the tuner's defaults, the study's sizes)."""
+    own = controllers.get(ctl).own_funnel
+    lc = LossConfig().replace(surfaces=(1.0, 1.0, 1.0, 1.0) if own else (1.0, 0.0, 0.0, 0.0))
+    adam = optimize.AdamConfig(steps=max(int(adam_steps), 1), lr=DEFAULT_LR.get(ctl, FALLBACK_LR),
+                               val_every=ts.val_every, patience=0)
+    return Settings(controller=ctl, space=study_space(ctl, preset), lc=lc, constraints=select.Constraints(),
+                    adam=adam, optimizer="both", cmaes_generations=max(int(generations), 1), popsize=ts.popsize,
+                    cmaes_sigma=ts.sigma, batch=ts.batch, horizon=ts.horizon, val_n=ts.val_n,
+                    val_horizon=ts.val_horizon, seed=ts.seed, variation_pct=ts.variation_pct)
 
 
 def _load_json(path):
@@ -125,150 +83,96 @@ def _load_json(path):
         return json.load(fh)
 
 
-def _adam_checkpoint(path, state):
-    meta = {k: state[k] for k in ("step", "best_loss", "since_best", "history", "elapsed", "stopped")}
-    io.write_npz(path, meta=np.array(json.dumps(meta, default=float)), **optimize.state_to_arrays(state))
+def _dir(out, ctl):
+    return os.path.join(out, "tune", ctl)
 
 
-def _adam_restore(path, ac):
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    return optimize.state_from_arrays(arrays, json.loads(str(arrays.pop("meta"))), ac)
+def prepare_controller(ctl: str, preset, ts: TuneSettings, out: str, hook: Callable = lambda stage: None,
+                       log: Callable = print, progress: bool = True) -> dict:
+    """Start choice, global stage if needed, measured costs and the plan of one controller
+    (cost.json; the engine's state in checkpoint.npz).
 
-
-def run_adam(obj, u0, ts: TuneSettings, plan: dict, path: str, hook: Callable, ctl: str, progress: bool):
-    from tqdm import tqdm
-
-    ac = optimize.AdamConfig(steps=plan["adam_steps"], lr=ts.lr, schedule="cosine", clip=1.0, patience=0)
-    state = _adam_restore(path, ac) if os.path.exists(path) else optimize.init_state(jnp.asarray(u0), ac)
-    bar = tqdm(total=ac.steps, initial=state["step"], desc=f"{ctl} adam", unit="step", disable=not progress,
-               file=sys.stderr, dynamic_ncols=True)
-
-    def on_step(rec):
-        bar.update(1)
-        bar.set_postfix_str(f"loss={rec['loss']:.4g}")
-        if ts.budget.unit == "seconds" and rec["wall_s"] >= plan["half"]:
-            state["stopped"] = "budget: wall-clock share spent"
-
-    def checkpoint(s):
-        _adam_checkpoint(path, s)
-        hook(f"{ctl}:adam:{s['step']}")
-
-    if state["step"] < ac.steps and not state["stopped"]:
-        state = optimize.run_adam(obj.value_and_grad, state, ac, on_step=on_step, checkpoint=checkpoint,
-                                  checkpoint_every=ts.checkpoint_every)
-    bar.close()
-    return state
-
-
-def run_cmaes(obj, space, u0, ts: TuneSettings, plan: dict, ctl: str, progress: bool) -> dict:
-    from tqdm import tqdm
-
-    limit = plan["half"] if ts.budget.unit == "seconds" else None
-    metered = study_budget.MeteredPopulation(obj.population_value, max_seconds=limit)
-    bar = tqdm(total=plan["cmaes_generations"], desc=f"{ctl} cma-es", unit="gen", disable=not progress,
-               file=sys.stderr, dynamic_ncols=True)
-
-    def on_gen(rec):
-        bar.update(1)
-        bar.set_postfix_str(f"best={rec['best_loss']:.4g}")
-
-    try:
-        optimize.run_cmaes(metered, np.asarray(u0), space.lower(), space.upper(), ts.sigma, ts.popsize,
-                           plan["cmaes_generations"], ts.seed, on_gen=on_gen)
-    except study_budget.Deadline:
-        pass
-    bar.close()
-    return {"u": [float(v) for v in metered.best_u], "loss": metered.best, "generations": metered.generations,
-            "seconds": metered.seconds}
-
-
-def study_space(ctl: str, preset):
-    """The tuned entries of a controller: the tuning defaults, and for PID also the velocity and
-    acceleration feed-forward when the start has them (a tuned PID is a real competitor)."""
-    params = DEFAULT_PARAMS.get(ctl)
-    if ctl == "pid" and preset.pid.kv > 0 and preset.pid.ka > 0:
-        params = params + ",kv,ka"
-    return make_space(ctl, params)
-
-
-def prepare_controller(ctl: str, preset, train, horizon: float, ts: TuneSettings, out: str,
-                       hook: Callable = lambda stage: None, log: Callable = print) -> dict:
-    """Choose the start, measure the costs and plan the budget of one controller (cost.json).
-
-    Run for every controller before any optimisation, so a budget too small for some
-    controller's measured costs stops the study before anything is optimised.
-    """
-    d = os.path.join(out, "tune", ctl)
+    Run for every controller before any local optimisation, so a budget too small for some
+    controller's measured costs stops the study before the local stages."""
+    d = _dir(out, ctl)
     cost_path = os.path.join(d, "cost.json")
     if os.path.exists(cost_path):
         return _load_json(cost_path)
-    space = study_space(ctl, preset)
-    batch = int(np.shape(train[0].J_m)[0])
-    name, base, gf, obj, u0, scores, n_eval = choose_start(space, preset, train, horizon, log)
-    m = study_budget.measure(obj, u0, ts.popsize, ts.repeats)
+    eng = Engine(preset, settings(ctl, preset, ts), log=log, progress=progress)
+    start = eng.global_stage(eng.prepare())
+    m = study_budget.measure(start.train, start.u0, eng.train_batch(0), ts.popsize, ts.repeats)
     ratio = float((ts.grad_cost_ratio or {}).get(ctl, m["ratio"]))
-    start_cost = n_eval * (batch if ts.budget.unit == "rollouts" else m["t_value_s"])
-    plan = study_budget.plan(ts.budget, batch, ts.popsize, ratio, m, start_cost)
-    cost = {"start": name, "gain_form": gf, "start_scores": scores, "start_evaluations": n_eval,
-            "start_cost": start_cost, "u0": [float(v) for v in u0], "measured": m, "ratio": ratio,
-            "batch": batch, "plan": plan}
+    spent = {"start_and_global": eng.spent(), "seconds": m["t_value_s"] * eng.spent() / max(ts.batch, 1)}
+    plan = study_budget.plan(ts.budget, ts.batch, ts.popsize, ratio, m, spent, eng.val_cost, ts.val_every)
+    cost = {"start": eng.state["start"]["name"], "gain_form": start.gain_form, "measured": m, "ratio": ratio,
+            "batch": ts.batch, "plan": plan, "spent_before_local": spent}
     os.makedirs(d, exist_ok=True)
+    state = optimize.init_state(np.asarray(start.u0), settings(ctl, preset, ts, plan["adam_steps"]).adam)
+    checkpoint.save(checkpoint.path_in(d), {"controller": ctl}, eng.state, state)
     io.write_json(cost_path, cost)
     hook(f"{ctl}:measured")
     return cost
 
 
-def tune_controller(ctl: str, preset, train, horizon: float, ts: TuneSettings, out: str,
-                    hook: Callable = lambda stage: None, progress: bool = True, log: Callable = print) -> dict:
+def tune_controller(ctl: str, preset, ts: TuneSettings, out: str, hook: Callable = lambda stage: None,
+                    progress: bool = True, log: Callable = print) -> dict:
     """Tune one controller (or continue its checkpoints); write DIR/tuned_<ctl>.toml; return result.json."""
-    d = os.path.join(out, "tune", ctl)
+    d = _dir(out, ctl)
     res_path = os.path.join(d, "result.json")
     if os.path.exists(res_path):
         return _load_json(res_path)
-    space = study_space(ctl, preset)
-    cost = prepare_controller(ctl, preset, train, horizon, ts, out, hook, log)
-    base, gf = {n: (p, g) for n, p, g in candidates(preset, ctl)}[cost["start"]]
-    obj = objective(space, preset, base, gf, train, horizon)
-    u0 = np.asarray(cost["u0"], float)
+    cost = prepare_controller(ctl, preset, ts, out, hook, log, progress)
     plan = cost["plan"]
+    s = settings(ctl, preset, ts, plan["adam_steps"], plan["cmaes_generations"])
+    eng = Engine(preset, s, log=log, progress=progress)
+    ck = checkpoint.path_in(d)
+    eng.state, adam_state = checkpoint.restore(ck, {"controller": ctl}, s.adam, s.space.size,
+                                               [n for n, _, _ in eng.candidates()])
+    start = eng.start_from_record()
+    start = dataclasses.replace(start, u0=np.asarray(eng.state["start"]["u0"], float))
     log(f"  {ctl}: start {cost['start']}, ρ = {cost['ratio']:.3g}, {plan['adam_steps']} Adam steps, "
         f"{plan['cmaes_generations']} CMA-ES generations of {ts.popsize}")
-    adam = run_adam(obj, u0, ts, plan, os.path.join(d, "adam.npz"), hook, ctl, progress)
-    cma_path = os.path.join(d, "cmaes.json")
-    if not os.path.exists(cma_path):
-        io.write_json(cma_path, run_cmaes(obj, space, u0, ts, plan, ctl, progress))
-        hook(f"{ctl}:cmaes")
-    cma = _load_json(cma_path)
-    use_cma = cma["loss"] < adam["best_loss"]  # ties go to Adam
-    best_u = np.asarray(cma["u"] if use_cma else adam["best_u"], float)
-    tuned = jax.tree_util.tree_map(np.asarray, space.apply(jnp.asarray(best_u), base))
-    which = "cmaes" if use_cma else "adam"
-    desc = (f"tuned by anfc study from preset {preset.name!r} ({ctl}, start {cost['start']}, {which}, "
-            f"budget {ts.budget.amount:g} {ts.budget.unit})")
-    tp = to_preset(preset, ctl, tuned, cost["gain_form"], f"{preset.name}-study-{ctl}", desc)
+
+    def save(st):
+        checkpoint.save(ck, {"controller": ctl}, eng.state, st)
+        hook(f"{ctl}:adam:{st['step']}")
+
+    adam_state = eng.adam(start, adam_state, checkpoint=save, checkpoint_every=ts.checkpoint_every)
+    eng.local_cmaes(start)
+    checkpoint.save(ck, {"controller": ctl}, eng.state, adam_state)
+    hook(f"{ctl}:cmaes")
+    res = eng.result()
+    given = res["is_given"] or not res["beats_given"]  # never worse than the preset as given
+    params = preset.params(ctl) if given else start.train.params(np.asarray(res["u"], float))
+    desc = (f"tuned by anfc study from preset {preset.name!r} ({ctl}, start {cost['start']}, selected "
+            f"{res['where']}, budget {ts.budget.amount:g} {ts.budget.unit})")
+    tp = evaluate.to_preset(preset, ctl, params, preset.sim.gain_form if given else start.gain_form,
+                            f"{preset.name}-study-{ctl}", desc)
     presets.save(tp, os.path.join(out, f"tuned_{ctl}.toml"))
-    result = {"controller": ctl, "optimizer": which, "start": cost["start"], "gain_form": cost["gain_form"],
-              "train_loss": {"adam": adam["best_loss"], "cmaes": cma["loss"]},
-              "tuned": space.describe(best_u), "budget_used": budget_used(ts, cost, adam, cma)}
+    result = {"controller": ctl, "start": cost["start"], "gain_form": start.gain_form, "selected": res["where"],
+              "optimizer": res["where"].split(":")[0], "line": res["line"], "validation": res["summary"],
+              "verdict": res["verdict"], "tuned": s.space.describe(np.asarray(res["u"], float)),
+              "budget_used": budget_used(ts, cost, eng, adam_state)}
     io.write_json(res_path, result)
     hook(f"{ctl}:done")
     return result
 
 
-def budget_used(ts: TuneSettings, cost: dict, adam: dict, cma: dict) -> dict:
-    """What was spent, in both units, per part (rollouts of Adam charged at the ratio ρ)."""
-    b, m = cost["batch"], cost["measured"]
-    a_roll = study_budget.adam_rollouts(adam["step"], b, cost["ratio"])
-    c_roll = study_budget.cmaes_rollouts(cma["generations"], ts.popsize, b)
-    s_roll = cost["start_evaluations"] * b
-    s_sec = cost["start_evaluations"] * m["t_value_s"]
+def budget_used(ts: TuneSettings, cost: dict, eng: Engine, adam_state: dict) -> dict:
+    """What was spent, in forward-equivalent training rollouts per part (Adam steps charged at ρ)."""
+    r = eng.state["rollouts"]
+    b = cost["batch"]
+    steps = adam_state["step"]
+    a_roll = study_budget.adam_rollouts(steps, b, cost["ratio"])
+    gens = (eng.state.get("cmaes") or {}).get("generations", 0)
+    c_roll = study_budget.cmaes_rollouts(gens, ts.popsize, b)
+    g_roll = r.get("global", 0.0)
+    v_roll = r.get("validation", 0.0)
     return {"unit": ts.budget.unit, "budget": ts.budget.amount, "grad_cost_ratio": cost["ratio"],
-            "grad_cost_ratio_measured": m["ratio"], "batch": b,
-            "start": {"evaluations": cost["start_evaluations"], "rollouts": s_roll, "seconds": s_sec},
-            "adam": {"steps": adam["step"], "rollouts": a_roll, "seconds": adam["elapsed"]},
-            "cmaes": {"generations": cma["generations"], "popsize": ts.popsize, "rollouts": c_roll,
-                      "seconds": cma["seconds"]},
-            "total_rollouts": s_roll + a_roll + c_roll,
-            "total_seconds": s_sec + adam["elapsed"] + cma["seconds"],
-            "compile_seconds": m["compile_s"]}
+            "grad_cost_ratio_measured": cost["measured"]["ratio"], "batch": b,
+            "validation": {"rollouts": v_roll, "validations": len(eng.state["validations"])},
+            "global": {"rollouts": g_roll},
+            "adam": {"steps": steps, "rollouts": a_roll, "seconds": adam_state["elapsed"]},
+            "cmaes": {"generations": gens, "popsize": ts.popsize, "rollouts": c_roll},
+            "total_rollouts": v_roll + g_roll + a_roll + c_roll,
+            "compile_seconds": cost["measured"]["compile_s"]}
