@@ -1,13 +1,13 @@
 """Benchmark worker ``grad_tuning``: the loss ``anfc-tune`` optimises, forward vs value_and_grad.
 
 The objective is built the way ``anfc-tune`` builds it (``tuning.config.validate`` of a
-``TuneConfig``, ``problem.training_set``, ``problem.make_objective`` around the "start"
-candidate of ``pipeline.candidates``): preset ``default``, controller ``anfc``, its default
+``TuneConfig``, the engine's training objective around the "preset" start candidate, on the
+first minibatch of its training stream): preset ``default``, controller ``anfc``, its default
 parameter space, the CLI's segment/truncate defaults unless the config overrides them. (The
-CLI's ``--init auto`` may start from the cascade instead: other values, the same program,
-gain form "derived" on this preset.) Timed are the jitted functions anfc-tune calls:
-``problem._value`` (the forward of the loss, as scored at the start) and
-``problem._value_and_grad`` (one Adam step), with the protocol of ``common.time_calls``.
+CLI's ``--init auto`` may start from a model-based start instead: other values, the same
+program, gain form "derived" on this preset.) Timed are the jitted functions anfc-tune calls:
+``problem._value`` (the forward of the loss) and ``problem._value_and_grad`` (one Adam step),
+with the protocol of ``common.time_calls``.
 """
 from __future__ import annotations
 
@@ -19,22 +19,24 @@ DEFAULTS = {"preset": "default", "controller": "anfc", "params": None, "segment"
 
 def build(T: int, B: int, dtype: str, preset: str = "default", controller: str = "anfc", params=None,
           segment=None, truncate=None):
-    """(setup, Objective, u0) of the anfc-tune job with horizon T·h and batch B (start point:
-    the preset's parameters). params/segment/truncate None: the CLI defaults."""
+    """(setup, Objective, u0, cases) of the anfc-tune job with horizon T·h and batch B (start
+    point: the preset's parameters; cases: minibatch 0 of its training stream).
+    params/segment/truncate None: the CLI defaults."""
     import jax.numpy as jnp
     from anfc_jax.config import presets
-    from tuning import config, pipeline, problem
+    from tuning import config
+    from tuning.engine import Engine
     if isinstance(T, bool) or not isinstance(T, int) or T < 1:
         raise ValueError(f"grad_tuning.T must be an integer >= 1 (samples), got {T!r}")
     h = presets.load(preset).sim.h
     kw = {k: v for k, v in (("segment", segment), ("truncate", truncate)) if v is not None}
     c = config.TuneConfig(preset=preset, controller=controller, params=params, horizon=T * h, batch=B,
-                          dtype=dtype, init="start", **kw)
+                          dtype=dtype, init="start", val_n=1, val_horizon=T * h, **kw)
     s = config.validate(c)
-    plants, refs = problem.training_set(s.preset, c.batch, c.perturb, c.seed, c.horizon)
-    params, gain_form = pipeline.candidates(s)["start"]
-    obj = problem.make_objective(s, params, gain_form, plants, refs, s.preset.spec)
-    return s, obj, jnp.asarray(s.space.encode(params), dtype)
+    eng = Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
+    (name, params, gain_form), = eng.candidates()
+    obj = eng.objective(params, gain_form, validation=False)
+    return s, obj, jnp.asarray(s.space.encode(params), dtype), eng.train_batch(0)
 
 
 TRANSCENDENTAL = ("exponential", "exponential-minus-one", "log", "log-plus-one", "tanh", "logistic", "sine",
@@ -117,8 +119,8 @@ def worker_grad_tuning(cfg, dtype):
     from tuning import problem
     c = dict(DEFAULTS, **cfg)
     T, B = int(c["T"]), int(c["batch"])
-    s, obj, u = build(T, B, dtype, c["preset"], c["controller"], c["params"], c["segment"], c["truncate"])
-    st, args = obj.static, obj._args()
+    s, obj, u, cases = build(T, B, dtype, c["preset"], c["controller"], c["params"], c["segment"], c["truncate"])
+    st, args = obj.static, obj._args(cases)
     rss0 = peak_rss_bytes()
     fwd, compile_f = _compile(problem._value, st, u, args)
     vg, compile_g = _compile(problem._value_and_grad, st, u, args)

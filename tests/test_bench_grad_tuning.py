@@ -17,7 +17,6 @@ import report  # noqa: E402
 import workers  # noqa: E402
 import workers_tuning  # noqa: E402
 
-from tuning import problem  # noqa: E402
 
 
 def _records(capsys, cfg):
@@ -40,8 +39,8 @@ def test_worker_times_the_tuning_loss_and_emits_both_records(capsys):
         assert r["memory_xla_grad"]["total_bytes"] > r["memory_xla_forward"]["total_bytes"] > 0
     assert vg["grad_over_forward"] == pytest.approx(vg["seconds"] / fw["seconds"])
     # the loss of the timed programs is the objective anfc-tune evaluates for this job
-    s, obj, u = workers_tuning.build(50, 2, "float64", controller="pid")
-    assert fw["loss"] == vg["loss_from_grad"] == pytest.approx(float(obj.value(u)[0]), rel=1e-13)
+    s, obj, u, cases = workers_tuning.build(50, 2, "float64", controller="pid")
+    assert fw["loss"] == vg["loss_from_grad"] == pytest.approx(float(obj.value(u, cases)[0]), rel=1e-13)
     assert obj.static.cfg.n_steps == 50 and not obj.static.cfg.record
     assert vg["grad_norm"] > 0  # the gradient itself: test_tuning_objective (central differences)
     # one forward and one backward loop, the step's transcendentals (plant friction, reference sines) in both
@@ -64,16 +63,17 @@ def test_worker_times_the_tuning_loss_and_emits_both_records(capsys):
 def test_objective_of_the_benchmark_is_the_cli_job():
     """build() makes the ANFC Objective anfc-tune makes: default parameter space, segment and
     truncate, the same static program, batch and start point."""
-    from tuning import config, pipeline
-    s, obj, u = workers_tuning.build(40, 3, "float64")
+    from tuning import config
+    from tuning.engine import Engine
+    s, obj, u, cases = workers_tuning.build(40, 3, "float64")
     c = config.TuneConfig(preset="default", controller="anfc", horizon=0.04, batch=3, init="start")
     s2 = config.validate(c)
-    plants, refs = problem.training_set(s2.preset, 3, c.perturb, c.seed, c.horizon)
-    params, gf = pipeline.candidates(s2)["start"]
-    obj2 = problem.make_objective(s2, params, gf, plants, refs, s2.preset.spec)
-    assert obj.static == obj2.static and obj.static.segment == 0 and not obj.static.truncate
+    eng = Engine(s2.preset, s2.settings, log=lambda *_: None, progress=False)
+    (name, params, gf), = eng.candidates()
+    obj2 = eng.objective(params, gf, validation=False)
+    assert name == "preset" and obj.static == obj2.static and obj.static.segment == 0 and not obj.static.truncate
     assert s.space.names == s2.space.names and len(s.space.names) == 4 + 16 + 3  # k, lam, phiinf2..4
     np.testing.assert_array_equal(np.asarray(u), s2.space.encode(params))
     leaves = jax.tree_util.tree_leaves
-    for a, b in zip(leaves((obj.refs, obj.plants)), leaves((obj2.refs, obj2.plants))):
+    for a, b in zip(leaves(cases), leaves(eng.train_batch(0))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -92,17 +92,21 @@ if len(sys.argv) > 2:  # two processes: process id, port
     jax.distributed.initialize(f"127.0.0.1:{sys.argv[3]}", num_processes=2, process_id=int(sys.argv[2]))
 import numpy as np
 from tuning import config, problem
+from tuning.engine import Engine
 assert jax.device_count() == int(sys.argv[1]), jax.devices()
-c = config.TuneConfig(preset="default", controller="anfc", params="k,phiinf2", horizon=0.2, batch=4, init="start")
+c = config.TuneConfig(preset="default", controller="anfc", params="k,phiinf2", horizon=0.2, batch=4, init="start",
+                      val_n=1, val_horizon=0.2)
 s = config.validate(c)
 pre = s.preset
-plants, refs = problem.training_set(pre, 4, 0.1, 0, 0.2)
+eng = Engine(pre, s.settings, log=lambda *_: None, progress=False)
 base = pre.params("anfc")
-obj = problem.make_objective(s, base, pre.sim.gain_form, plants, refs, pre.spec)
+obj = eng.objective(base, pre.sim.gain_form, validation=False)
+cases = eng.train_batch(0)
 u = s.space.encode(base)
-(L, _), g = obj.value_and_grad(u)
+(L, _), g = obj.value_and_grad(u, cases)
+amp = problem.shard_batch(cases).refs.amp
 print(json.dumps({"loss": float(L), "grad": np.asarray(g).tolist(),
-                  "sharded": len(obj.refs.amp.sharding.device_set) if hasattr(obj.refs.amp, "sharding") else 1}))
+                  "sharded": len(amp.sharding.device_set) if hasattr(amp, "sharding") else 1}))
 """
 
 

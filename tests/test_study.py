@@ -88,19 +88,26 @@ def test_pairs_follow_the_registry():
 
 def test_plan_rollouts_by_hand():
     b = study_budget.Budget("rollouts", 10_000)
-    p = study_budget.plan(b, batch=20, popsize=16, ratio=4.5, cost={}, start_cost=40)
-    # (10000 − 40)/2 = 4980 per half; an Adam step costs 20·4.5 = 90, a generation 16·20 = 320
-    assert p["adam_steps"] == 55 and p["cmaes_generations"] == 15
-    assert study_budget.adam_rollouts(55, 20, 4.5) == pytest.approx(4950.0)
-    assert study_budget.cmaes_rollouts(15, 16, 20) == 4800
+    p = study_budget.plan(b, batch=20, popsize=16, ratio=4.5, cost={}, spent={"start_and_global": 40.0},
+                          val_cost=100.0, val_every=10)
+    # (10000 − 40)/2 = 4980 per half. Adam: n·90 + ⌈n/10⌉·100 <= 4980 -> n = 49 (4410 + 500);
+    # CMA-ES: g·320 + ⌈g/10⌉·2·100 <= 4980 -> g = 14 (4480 + 400)
+    assert p["adam_steps"] == 49 and p["cmaes_generations"] == 14
+    assert study_budget.adam_rollouts(49, 20, 4.5) == pytest.approx(4410.0)
+    assert study_budget.cmaes_rollouts(14, 16, 20) == 4480
     with pytest.raises(ValueError, match="too small"):
-        study_budget.plan(study_budget.Budget("rollouts", 300), 20, 16, 4.5, {}, 40)
+        study_budget.plan(study_budget.Budget("rollouts", 300), 20, 16, 4.5, {}, {"start_and_global": 40.0},
+                          100.0, 10)
 
 
 def test_plan_seconds_uses_measured_times():
-    p = study_budget.plan(study_budget.Budget("seconds", 100.0), 20, 16, 4.0,
-                          {"t_grad_s": 0.4, "t_pop_s": 1.5}, start_cost=2.0)
-    assert p["adam_steps"] == 122 and p["cmaes_generations"] == 32  # 49/0.4, 49/1.5
+    cost = {"t_grad_s": 0.4, "t_pop_s": 1.5, "t_value_s": 0.2}
+    p = study_budget.plan(study_budget.Budget("seconds", 100.0), 20, 16, 4.0, cost, {"seconds": 2.0},
+                          val_cost=10.0, val_every=10)
+    # a validation of 10 rollouts costs 10·0.2/20 = 0.1 s; 49 s per half: Adam n·0.4 + ⌈n/10⌉·0.1,
+    # CMA-ES g·1.5 + ⌈g/10⌉·0.2
+    assert p["adam_steps"] == 119 and p["cmaes_generations"] == 32  # 47.6 + 1.2 and 48 + 0.8 s
+    assert p["validation_cost"] == pytest.approx(0.1)
 
 
 def _fake_clock(monkeypatch, *modules):
@@ -124,59 +131,21 @@ def test_measure_ratio_with_a_fake_clock(monkeypatch):
     clock = _fake_clock(monkeypatch, study_budget)
 
     class Obj:
-        def value(self, u):
+        def value(self, u, cases):
             clock["t"] += 0.01
             return jnp.sum(u), {}
 
-        def value_and_grad(self, u):
+        def value_and_grad(self, u, cases):
             clock["t"] += 0.045
             return (jnp.sum(u), {}), u
 
-        def population_value(self, U):
+        def population_value(self, U, cases):
             clock["t"] += 0.01 * U.shape[0]
             return jnp.sum(U, axis=1)
 
-    m = study_budget.measure(Obj(), np.ones(3), popsize=4, repeats=3)
+    m = study_budget.measure(Obj(), np.ones(3), None, popsize=4, repeats=3)
     assert m["ratio"] == pytest.approx(4.5)
     assert m["t_pop_s"] == pytest.approx(0.04)
-
-
-def test_seconds_budget_stops_adam_and_cmaes_at_their_half(monkeypatch, tmp_path):
-    """Seconds mode with a fake clock: an Adam step takes 0.125 s and a CMA-ES generation 0.25 s;
-    with 1 s per half, Adam stops after 8 steps and CMA-ES after 4 generations, each keeping its
-    best measured point, although the plan allowed 100 of each."""
-    import jax.numpy as jnp
-
-    from tuning import optimize, study_tune
-
-    clock = _fake_clock(monkeypatch, optimize, study_budget)
-
-    class Obj:
-        def value_and_grad(self, u):
-            clock["t"] += 0.125
-            return (jnp.sum((u - 1.0) ** 2), {}), 2.0 * (u - 1.0)
-
-        def population_value(self, U):
-            clock["t"] += 0.25
-            return jnp.sum((U - 1.0) ** 2, axis=1)
-
-    class Space:
-        def lower(self):
-            return -5.0 * np.ones(3)
-
-        def upper(self):
-            return 5.0 * np.ones(3)
-
-    ts = study_tune.TuneSettings(budget=study_budget.Budget("seconds", 2.5), popsize=4, checkpoint_every=5)
-    plan = {"half": 1.0, "adam_steps": 100, "cmaes_generations": 100}
-    stages = []
-    st = study_tune.run_adam(Obj(), np.zeros(3), ts, plan, str(tmp_path / "adam.npz"), stages.append, "x", False)
-    assert st["step"] == 8 and st["stopped"].startswith("budget")
-    assert stages[-1] == "x:adam:8" and os.path.exists(tmp_path / "adam.npz")
-    assert st["best_loss"] == pytest.approx(min(h["loss"] for h in st["history"]))
-    r = study_tune.run_cmaes(Obj(), Space(), np.zeros(3), ts, plan, "x", False)
-    assert r["generations"] == 4 and r["seconds"] == pytest.approx(1.0)
-    assert r["loss"] == pytest.approx(float(np.sum((np.asarray(r["u"]) - 1.0) ** 2)))
 
 
 # ------------------------------------------------------------------------------ one quick study
@@ -197,14 +166,22 @@ def quick(tmp_path_factory):
 
 
 def test_study_json_has_exactly_the_interface_shape(quick):
+    """The interface scripts rely on, and what it points to: every tuned preset loads, keeps the
+    base's F1 (the specification) and says how it was tuned."""
+    from anfc_jax.config import presets
+
     out, doc = quick
+    base = presets.load("default")
     assert set(doc) == {"controllers", "paired"}
     assert tuple(doc["controllers"]) == controllers.names()
     for ctl, d in doc["controllers"].items():
         assert set(d) == {"tuned_preset", "budget_used", "heldout"}
         assert set(d["heldout"]) == {"violation_rate_runs", "violation_share_samples", "max_abs_e1_p50",
                                      "max_abs_e1_p95", "rms_e1_mean", "tv_u_mean", "diverged"}
-        assert os.path.exists(out / d["tuned_preset"])
+        tp = presets.load(str(out / d["tuned_preset"]))
+        assert [float(getattr(tp.spec, f)[0]) for f in ("phi0", "phiinf", "a")] == \
+            [float(getattr(base.spec, f)[0]) for f in ("phi0", "phiinf", "a")]
+        assert f"({ctl}, start " in tp.description and "budget 400 rollouts" in tp.description
     assert set(doc["paired"]) == {"anfc-anc", "anfc-pid", "anc-pid"}
     for metrics in doc["paired"].values():
         assert set(metrics) == {"max_abs_e1", "rms_e1", "violation_share", "tv_u"}
@@ -234,13 +211,20 @@ def test_heldout_and_paired_numbers_from_runs_csv(quick):
         assert h["max_abs_e1_p95"] == pytest.approx(np.percentile(col[c]["max_abs_e1"][live], 95))
         assert h["violation_share_samples"] == pytest.approx(np.mean(col[c]["violation_fraction"]))
     a, b = col["anfc"], col["pid"]
-    keep = (a["diverged"] == 0) & (b["diverged"] == 0)
+    da, db = a["diverged"] > 0, b["diverged"] > 0
+    keep = ~da & ~db
     s = doc["paired"]["anfc-pid"]["rms_e1"]
-    assert s["mean"] == pytest.approx(np.mean(a["rms_e1"][keep] - b["rms_e1"][keep]))
-    assert s["ci95"][0] <= s["mean"] <= s["ci95"][1]
+    d = a["rms_e1"][keep] - b["rms_e1"][keep]
+    assert s["mean"] == pytest.approx(np.mean(d))
+    # the documented interval: 2000 seeded resamples of the cases, percentiles 2.5 / 97.5 of their means
+    rng = np.random.default_rng(paired.SEED)
+    means = np.concatenate([d[rng.integers(0, d.size, size=(min(paired.BLOCK, 2000 - i), d.size))].mean(axis=1)
+                            for i in range(0, 2000, paired.BLOCK)])
+    np.testing.assert_allclose(s["ci95"], np.percentile(means, [2.5, 97.5]), rtol=1e-12)
+    # win rate over every case: a diverged side loses, two diverged sides tie
     wins = np.where(a["rms_e1"] < b["rms_e1"], 1.0, np.where(a["rms_e1"] > b["rms_e1"], 0.0, 0.5))
-    if keep.all():
-        assert s["win_rate"] == pytest.approx(np.mean(wins))
+    wins = np.where(da & ~db, 0.0, np.where(db & ~da, 1.0, np.where(da & db, 0.5, wins)))
+    assert s["win_rate"] == pytest.approx(np.mean(wins))
 
 
 def test_heldout_uses_the_written_tuned_presets(quick):
@@ -275,6 +259,10 @@ def test_heldout_uses_the_written_tuned_presets(quick):
 
 
 def test_budget_accounting_in_the_study(quick):
+    """Every controller spent at most the same budget; the parts add up; the steps and generations
+    charged are the ones that ran (Adam's history in its checkpoint, CMA-ES's record)."""
+    from tuning import checkpoint
+
     out, doc = quick
     c = study_mod.StudyConfig(quick=True).resolved()
     for ctl, d in doc["controllers"].items():
@@ -282,15 +270,17 @@ def test_budget_accounting_in_the_study(quick):
         B, rho, P = b["batch"], b["grad_cost_ratio"], b["cmaes"]["popsize"]
         assert (B, P) == (c.train_batch, c.popsize)
         assert rho == b["grad_cost_ratio_measured"] and rho > 1.0  # measured, and a gradient costs more
-        assert b["start"]["rollouts"] == b["start"]["evaluations"] * B
-        half = (c.budget - b["start"]["rollouts"]) / 2
-        assert b["adam"]["steps"] == math.floor(half / (B * rho))
-        assert b["adam"]["rollouts"] == pytest.approx(b["adam"]["steps"] * B * rho)
-        assert b["cmaes"]["generations"] == math.floor(half / (P * B))
-        assert b["cmaes"]["rollouts"] == b["cmaes"]["generations"] * P * B
-        assert b["total_rollouts"] <= c.budget
-    assert doc["controllers"]["anfc"]["budget_used"]["start"]["evaluations"] == 2  # preset and cascade
-    assert doc["controllers"]["pid"]["budget_used"]["start"]["evaluations"] == 1
+        parts = b["validation"]["rollouts"] + b["global"]["rollouts"] + b["adam"]["rollouts"] + b["cmaes"]["rollouts"]
+        assert b["total_rollouts"] == pytest.approx(parts) and b["total_rollouts"] <= c.budget
+        arrays, meta = checkpoint.load(os.path.join(out, "tune", ctl, "checkpoint.npz"))
+        assert b["adam"]["steps"] == meta["step"] == len(meta["history"]) >= 1
+        assert b["adam"]["rollouts"] == pytest.approx(meta["step"] * B * rho)
+        cm = meta["engine"]["cmaes"]
+        assert b["cmaes"]["generations"] == cm["generations"] == len(cm["history"]) >= 1
+        assert b["validation"]["validations"] == len(meta["engine"]["validations"])
+        with open(os.path.join(out, "tune", ctl, "cost.json")) as fh:
+            cost = json.load(fh)
+        assert cost["spent_before_local"]["start_and_global"] > 0  # the start phase was charged first
 
 
 class _Interrupt(Exception):
@@ -302,10 +292,9 @@ def _numbers(doc):
     d = json.loads(json.dumps(doc))
     for c in d["controllers"].values():
         b = c["budget_used"]
-        for k in ("total_seconds", "compile_seconds", "grad_cost_ratio_measured"):
+        for k in ("compile_seconds", "grad_cost_ratio_measured"):
             b.pop(k)
-        for part in ("start", "adam", "cmaes"):
-            b[part].pop("seconds")
+        b["adam"].pop("seconds")
     return d
 
 

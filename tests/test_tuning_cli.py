@@ -1,5 +1,5 @@
-"""``anfc-tune`` end to end, tiny: resume (in-process and after a real SIGKILL), corrupt and
-foreign checkpoints, the CMA-ES optimiser, the baseline, --tighten, bad input."""
+"""``anfc-tune`` end to end, tiny: outputs, resume (in-process and after a real SIGKILL), corrupt
+and foreign checkpoints, the CMA-ES optimiser, the baseline, --tighten, bad input."""
 from __future__ import annotations
 
 import json
@@ -14,11 +14,13 @@ import numpy as np
 import pytest
 
 from anfc_jax.config import presets
-from tuning import cli, config, evaluate, optimize, problem
+from tuning import cli, config, evaluate, optimize, pipeline
+from tuning.engine import Engine
 
 SMALL = ["--preset", "default", "--controller", "anfc", "--params", "k,phiinf2,lam1_2", "--horizon", "0.3",
-         "--batch", "3", "--steps", "8", "--checkpoint-every", "4", "--holdout", "3", "--holdout-horizon", "0.5",
-         "--init", "start", "--quiet", "--lr", "0.05", "--popsize", "4"]
+         "--batch", "3", "--steps", "8", "--checkpoint-every", "4", "--val-every", "4", "--val-n", "3",
+         "--val-horizon", "0.5", "--holdout", "3", "--holdout-horizon", "0.5", "--init", "start", "--quiet",
+         "--lr", "0.05", "--popsize", "4"]
 POPSIZE = 4  # the baseline: 8 Adam steps of 3 rollouts = 2 generations of 4 candidates
 TIGHTEN = ["--tighten", "--tighten-factor", "0.3", "--tighten-steps", "1"]
 
@@ -53,22 +55,51 @@ def _assert_same_run(a, b):
     ha, hb = _history(a), _history(b)
     for key in ("loss", "grad_norm", "barrier", "track"):
         assert [h[key] for h in ha["steps"]] == [h[key] for h in hb["steps"]], key
+    assert ha["validations"] == hb["validations"] and ha["result"] == hb["result"]
     assert open(os.path.join(a, "tuned.toml")).read() == open(os.path.join(b, "tuned.toml")).read()
 
 
 def test_outputs_of_a_run(ref_run):
     h = _history(ref_run)
-    assert len(h["steps"]) == 8 and h["rollouts"] == 8 * 3
-    assert set(h["steps"][0]) >= {"loss", "barrier", "track", "effort", "smooth", "diverged", "grad_norm", "wall_s"}
+    assert len(h["steps"]) == 8 and h["rollouts"]["adam"] == 8 * 3
+    assert set(h["steps"][0]) >= {"loss", "barrier", "track", "effort", "chatter", "saturation", "budget",
+                                  "diverged", "grad_norm", "wall_s"}
+    assert [v["where"] for v in h["validations"]] == ["start:preset", "adam:4", "adam:8"]
     for f in ("tuned.toml", "history.json", "loss.png", "before_after.png", "checkpoint.npz"):
         assert os.path.getsize(os.path.join(ref_run, f)) > 0
+    res = h["result"]
+    assert res["where"] == min(h["validations"], key=lambda v: tuple(v["key"]))["where"]  # the best validated
     tuned = presets.load(os.path.join(ref_run, "tuned.toml"))  # a complete preset the simulator accepts
     d = presets.get("default")
-    assert tuned.anfc.k[0] == pytest.approx(h["tuned"]["k1"], rel=1e-12)
-    assert tuned.anfc.phiinf[1] == pytest.approx(h["tuned"]["phiinf2"], rel=1e-12)
-    assert tuned.anfc.phi0[1] == d.anfc.phi0[1]  # ratio tie: constant F2 stays constant
-    assert tuned.anfc.k[0] != pytest.approx(d.anfc.k[0], rel=1e-3)  # it moved
-    assert tuned.anfc.lam[0][1] != d.anfc.lam[0][1] and tuned.anfc.lam[1] == d.anfc.lam[1]
+    if res["where"] == "start:preset":  # nothing validated better: the preset comes back as it was
+        assert tuned == d and "returned unchanged" in res["line"]
+    else:
+        assert tuned.anfc.k[0] == pytest.approx(h["tuned"]["k1"], rel=1e-12)
+        assert tuned.anfc.phiinf[1] == pytest.approx(h["tuned"]["phiinf2"], rel=1e-12)
+        assert tuned.anfc.phi0[1] == d.anfc.phi0[1]  # ratio tie: constant F2 stays constant
+        assert tuned.anfc.lam[1] == d.anfc.lam[1]  # only lam1_2 of the λ is tuned
+    assert set(h["holdout"]["after"]) >= {"violation_rate_runs", "max_abs_e1_after_p95", "tv_u_mean", "diverged",
+                                         "saturated_share_mean", "inner_violation_rate_runs"}
+    assert h["start"]["effort_basis"].startswith("1.5 x the preset")
+
+
+def test_the_written_preset_scores_what_history_says(ref_run):
+    """tuned.toml, read back and validated again, gives the selected point's validation record."""
+    h = _history(ref_run)
+    s = config.validate(cli_config(SMALL))
+    eng = Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
+    eng.prepare()
+    tp = presets.load(os.path.join(ref_run, "tuned.toml"))
+    obj = eng.objective(tp.params("anfc"), tp.sim.gain_form, validation=True)
+    rec = eng.validate(obj, s.space.encode(tp.params("anfc")), "check", keep=False)
+    assert rec["summary"]["loss"] == pytest.approx(h["result"]["summary"]["loss"], rel=1e-9)
+
+
+def cli_config(argv) -> config.TuneConfig:
+    """The TuneConfig the CLI builds from ``argv`` (without --out and the flags that are not options)."""
+    args = cli.build_parser().parse_args(argv + ["--out", "x"])
+    skip = ("out", "resume", "overwrite", "stop_after", "no_figures", "quiet", *cli.DIST_KEYS)
+    return config.TuneConfig(figures=not args.no_figures, **{k: v for k, v in vars(args).items() if k not in skip})
 
 
 def test_resume_equals_uninterrupted(ref_run, tmp_path):
@@ -87,8 +118,9 @@ def test_resume_equals_uninterrupted(ref_run, tmp_path):
     assert _snapshot(b) == before
 
 
-# The killed process: the second checkpoint (after step 8) sleeps before it is written, so
-# steps 5..8 are lost with the process; the test kills it there with SIGKILL.
+# The killed process: the third checkpoint (0: after the start phase, 1: step 4, 2: step 8)
+# sleeps before it is written, so steps 5..8 are lost with the process; the test kills it
+# there with SIGKILL.
 KILLED = r"""
 import sys, time
 import tuning.checkpoint as ck
@@ -97,7 +129,7 @@ marker, argv = sys.argv[1], sys.argv[2:]
 save, calls = ck.save, []
 def slow_save(*a, **kw):
     calls.append(1)
-    if len(calls) == 2:
+    if len(calls) == 3:
         open(marker, "w").close()
         time.sleep(600)
     save(*a, **kw)
@@ -106,6 +138,7 @@ sys.exit(cli.main(argv))
 """
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_is_bit_identical(ref_run, tmp_path):
     out, marker = str(tmp_path / "killed"), str(tmp_path / "marker")
     proc = subprocess.Popen([sys.executable, "-c", KILLED, marker] + SMALL + ["--out", out, "--no-figures"],
@@ -183,17 +216,12 @@ def test_cmaes_optimizer_never_ends_above_its_start(tmp_path):
     out = str(tmp_path / "cm")
     assert cli.main(SMALL + ["--out", out, "--optimizer", "cmaes", "--no-figures"]) == 0  # 8 steps = 2 gens of 4
     h = _history(out)
-    assert len(h["steps"]) == 2 and h["rollouts"] == 2 * 4 * 3
-    start_loss = h["start"]["scores"]["start"]
-    # the training loss of the written preset, recomputed from the TOML file
-    s = config.validate(config.TuneConfig(preset="default", params="k,phiinf2,lam1_2", horizon=0.3, batch=3,
-                                          init="start"))
-    plants, refs = problem.training_set(s.preset, 3, 0.1, 0, 0.3)
-    tuned = presets.load(os.path.join(out, "tuned.toml")).params("anfc")
-    obj = problem.make_objective(s, s.preset.params("anfc"), "derived", plants, refs, s.preset.spec)
-    loss = float(obj.value(jnp.asarray(s.space.encode(tuned)))[0])
-    assert loss <= start_loss * (1 + 1e-9), (loss, start_loss)
-    assert loss == pytest.approx(h["best_train_loss"], rel=1e-6)
+    assert h["rollouts"]["cmaes"] == 2 * 4 * 3 and len(h["cmaes"]["history"]) == 2
+    wheres = [v["where"] for v in h["validations"]]
+    assert wheres == ["start:preset", "cmaes:2:mean", "cmaes:2:best"]  # val-every 4 > 2 generations: at the end
+    start = h["validations"][0]
+    assert tuple(h["result"]["key"]) <= tuple(start["key"])  # never worse than its start on validation
+    assert h["result"]["where"] in wheres
 
 
 def test_baseline_spends_the_rollouts_of_the_local_stage(ref_run):
@@ -201,10 +229,10 @@ def test_baseline_spends_the_rollouts_of_the_local_stage(ref_run):
     b = h["baseline"]
     adam_steps = len(h["steps"])
     assert b["generations"] == adam_steps // POPSIZE == len(b["history"])
-    assert b["rollouts"] == b["generations"] * POPSIZE * 3 == h["rollouts"]  # 8 steps × 3 = 2 gens × 4 × 3
+    assert b["rollouts"] == b["generations"] * POPSIZE * 3 == h["rollouts"]["adam"]  # 8 steps × 3 = 2 gens × 4 × 3
     bp = presets.load(os.path.join(ref_run, "baseline_cmaes.toml"))
     assert bp.description == "CMA-ES baseline" and bp.sim.gain_form == "derived"
-    assert b["holdout"]["n_runs"] == 3 and b["best_train_loss"] == min(g["best_loss"] for g in b["history"])
+    assert b["holdout"]["n_runs"] == 3 and b["selected"].startswith("baseline:")
     assert optimize.cmaes_generations(7, POPSIZE) == 1  # the rule rounds down (7 steps -> 1 generation of 4)
 
 
@@ -216,16 +244,22 @@ def test_tighten_stops_at_the_first_level_above_one_percent(ref_run):
     np.testing.assert_allclose([lv["phiinf1"] for lv in levels], start * 0.3 ** np.arange(1, len(levels) + 1),
                                rtol=1e-12)
     for lv in levels[:-1]:
-        assert lv["ok"] and lv["violation_rate"] <= 0.01 and lv["n_diverged"] == 0
+        assert lv["ok"] and lv["violation_share_samples"] <= 0.01 and lv["diverged"] == 0
     last = levels[-1]
-    assert not last["ok"] and (last["violation_rate"] > 0.01 or last["n_diverged"] > 0)
+    assert not last["ok"] and (last["violation_share_samples"] > 0.01 or last["diverged"] > 0)
     assert t["smallest_phiinf1"] == levels[-2]["phiinf1"]
     # the written preset, scored again from its TOML on the same held-out set, is that level's
     tp = presets.load(os.path.join(ref_run, "tightened.toml"))
     assert tp.spec.phiinf[0] == pytest.approx(levels[-2]["phiinf1"], rel=1e-12)
-    hp, hr = problem.holdout_set(tp, 3, 0.1, 0, 0.5)
-    ev = evaluate.holdout("anfc", tp.params("anfc"), tp.sim, hp, hr, tp.spec, 0.5)
-    assert ev["violation_rate"] == pytest.approx(levels[-2]["violation_rate"], abs=1e-12)
+    s = config.validate(cli_config(SMALL))
+    job = pipeline.Job(s, "", {}, None)
+    cases, T = pipeline.holdout_cases(job)
+    ev = evaluate.holdout("anfc", tp.params("anfc"), tp.sim, cases, tp.spec, T)
+    assert ev["violation_share_samples"] == pytest.approx(levels[-2]["violation_share_samples"], abs=1e-12)
+
+
+def test_the_default_preset_is_default():
+    assert cli.build_parser().parse_args(["--out", "x"]).preset == "default"  # paper's printed gains diverge
 
 
 @pytest.mark.parametrize("extra,msg", [
@@ -237,9 +271,18 @@ def test_tighten_stops_at_the_first_level_above_one_percent(ref_run):
     (["--steps", "-3"], "--steps must be an integer >= 1, got -3"),
     (["--patience", "-1"], "--patience must be an integer >= 0, got -1"),
     (["--controller", "lqr"], "--controller must be one of"),
-    (["--controller", "pid", "--init", "cascade"], "--init cascade is defined for the DSC controllers"),
-    (["--optimizer", "sgd"], "--optimizer must be one of ['adam', 'cmaes']"),
-    (["--global", "x"], "--global must be one of ['none', 'cmaes']"),
+    (["--optimizer", "sgd"], "--optimizer must be one of ['adam', 'cmaes', 'both']"),
+    (["--global", "x"], "--global must be one of ['auto', 'none', 'cmaes']"),
+    (["--init", "x"], "--init must be one of ['auto', 'start', 'model']"),
+    (["--data", "stale"], "--data must be one of ['fresh', 'fixed']"),
+    (["--families", "sine,square"], "square"),
+    (["--plants", "nominal,rigid"], "rigid"),
+    (["--plant-variation", "100"], "--plant-variation must be in [0, 100)"),
+    (["--val-n", "0"], "--val-n must be an integer >= 1, got 0"),
+    (["--val-horizon", "-1"], "--val-horizon must be > 0"),
+    (["--constraints", "f1=2"], "--constraints f1 must be in [0, 1], got 2.0"),
+    (["--constraints", "speed=1"], "--constraints: expected NAME=VALUE with NAME one of"),
+    (["--constraints", "effort=x"], "--constraints: effort must be a number, got 'x'"),
     (["--preset", "nosuch"], "unknown preset 'nosuch'"),
     (["--resume"], "no checkpoint"),
 ])

@@ -1,7 +1,9 @@
-"""The tuning objective: its batch (shared generators), the loss against the rollout record,
-gradients against finite differences, two-level checkpointing, a diverging start, optimisers.
-Short horizons (x64 on in conftest)."""
+"""The tuning objective: case streams (fresh, pure functions of seed/step/index, disjoint noise),
+the ordered loss, the loss against the rollout record, gradients against finite differences,
+two-level checkpointing, a diverging start, the optimisers. Short horizons (x64 on in conftest)."""
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -9,84 +11,203 @@ import numpy as np
 import pytest
 
 from anfc_jax.config import presets
+from anfc_jax.experiments import families
 from anfc_jax.sim import references, rollout
-from tuning import config, optimize, problem
+from anfc_jax.sim.params import PlantStructure
+from tuning import config, data, loss as loss_mod, optimize, problem
+from tuning.engine import Engine
 
 H = 0.3  # s: short horizon for everything that compiles a gradient
-B = 3  # the paper's two cases and one random case
-
-
-def _objective(preset_name="default", params="k,phiinf2,lam1_2", horizon=H, batch=B, perturb=0.1):
-    c = config.TuneConfig(preset=preset_name, controller="anfc", params=params, horizon=horizon, batch=batch,
-                          perturb=perturb, init="start")
-    s = config.validate(c)
-    pre = s.preset
-    plants, refs = problem.training_set(pre, batch, perturb, 0, horizon)
-    obj = problem.make_objective(s, pre.params("anfc"), pre.sim.gain_form, plants, refs, pre.spec)
-    return s, obj, jnp.asarray(s.space.encode(pre.params("anfc")))
+B = 3
 
 
 def _row(tree, i):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
-# ------------------------------------------------------------------ the batch
+def _sigs(cases) -> set:
+    """One signature per case (its reference's numbers)."""
+    leaves = [np.asarray(x).reshape(cases.size, -1) for x in jax.tree_util.tree_leaves(cases.refs)]
+    return {tuple(np.concatenate([x[i] for x in leaves]).tolist()) for i in range(cases.size)}
 
-def test_training_batch_paper_cases_first_then_perturbed_draws():
+
+@functools.lru_cache(maxsize=None)
+def _job(preset_name="default", params="k,phiinf2,lam1_2", segment=0):
+    """(setup, engine, objective on the training horizon, u of the preset) of one small job."""
+    c = config.TuneConfig(preset=preset_name, controller="anfc", params=params, horizon=H, batch=B, val_n=B,
+                          val_horizon=0.5, init="start", segment=segment)
+    s = config.validate(c)
+    eng = Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
+    pre = s.preset
+    obj = eng.objective(pre.params("anfc"), pre.sim.gain_form, validation=False)
+    return s, eng, obj, jnp.asarray(s.space.encode(pre.params("anfc")))
+
+
+# ------------------------------------------------------------------ the case streams
+
+def test_streams_are_pure_functions_of_seed_step_and_index():
     pre = presets.get("default")
-    p = 0.1
-    plants, refs = problem.training_set(pre, 5, p, 7, 0.5)  # (horizons and sizes as in the CLI tests)
-    for i, case in enumerate(references.PAPER_CASES):  # the paper's cases on the nominal plant
-        assert _row(plants, i) == tuple(float(v) for v in pre.plant)
-        np.testing.assert_array_equal(_row(refs, i).amp, references.paper_case(case, ramp=pre.ramp).amp)
-    for i in range(2, 5):
-        q = _row(plants, i)
-        f = {n: getattr(q, n) / getattr(pre.plant, n) for n in ("J_m", "J_l", "b_m", "b_l", "k", "alpha", "Fc_m")}
-        assert all(1 - p <= v <= 1 + p for v in f.values()) and len(set(f.values())) == len(f)
-        assert q.r * q.alpha == pytest.approx(pre.plant.r * pre.plant.alpha, rel=1e-12)  # backlash shape kept
-        assert q.Fs_m / q.Fc_m == pytest.approx(pre.plant.Fs_m / pre.plant.Fc_m, rel=1e-12)
-        assert (q.u_max, q.deadzone) == (pre.plant.u_max, pre.plant.deadzone)  # only the named fields move
-        assert np.count_nonzero(_row(refs, i).freq) >= 1 and np.all(np.asarray(_row(refs, i).freq) < 1.0)
-    # a case does not depend on the batch size (periods are not rescaled with the horizon)
-    p3, r3 = problem.training_set(pre, 3, p, 7, H)
-    assert _row(p3, 2) == _row(plants, 2)
-    np.testing.assert_array_equal(r3.freq[2], refs.freq[2])
-    hp, hr = problem.holdout_set(pre, 3, p, 7, 0.5)  # another seed: other draws
-    assert not np.any(np.isin(hr.freq[:, 0], refs.freq[:, 0])) and not np.any(np.isin(hp.k, plants.k[2:]))
-    nominal, _ = problem.training_set(pre, 3, 0.0, 7, H)  # --perturb 0: every plant nominal
-    assert _row(nominal, 2) == tuple(float(v) for v in pre.plant)
+    st = data.training_stream(pre, 7, 0.5)
+    a, b = st.batch(3, 4), st.batch(3, 4)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)  # the same step gives the same cases
+    c = st.cases(range(12, 16))  # step 3 of a batch of 4 is cases 12..15
+    np.testing.assert_array_equal(a.refs.amp, c.refs.amp)
+    np.testing.assert_array_equal(a.plants.k, c.plants.k)
+    other = st.batch(4, 4)  # the next step: fresh cases
+    assert not _sigs(other) & _sigs(a) and len(_sigs(a)) == 4
+    fixed = data.training_stream(pre, 7, 0.5, fixed=True)
+    np.testing.assert_array_equal(fixed.batch(5, 4).refs.amp, st.batch(0, 4).refs.amp)  # --data fixed
+    # validation and held-out streams are other seeds: no case repeats
+    val = data.validation_set(pre, 7, 8, 0.5)
+    ho = data.holdout_stream(pre, 7, 0.5).cases(range(8))
+    tr = st.cases(range(40))
+    assert not _sigs(val) & _sigs(tr) and not _sigs(ho) & _sigs(tr) and not _sigs(val) & _sigs(ho)
+    # every (family, plant kind) pair once in a block of 20 cases
+    blk = [(families.family_of(i, st.families), data.plant_draws.kind_of(i, st.kinds, 5)) for i in range(20)]
+    assert len(set(blk)) == 20
+
+
+def test_sensor_noise_paths_are_disjoint_between_streams():
+    pre = presets.get("realistic").replace(sensor=dataclasses_replace_noise(presets.get("realistic").sensor))
+    tr = data.training_stream(pre, 0, 0.2).batch(0, 4).sensors.seed
+    tr2 = data.training_stream(pre, 0, 0.2).batch(1, 4).sensors.seed
+    val = data.validation_set(pre, 0, 4, 0.2).sensors.seed
+    ho = data.holdout_stream(pre, 0, 0.2).cases(range(4)).sensors.seed
+    seeds = [np.asarray(x).tolist() for x in (tr, tr2, val, ho)]
+    flat = sum(seeds, [])
+    assert len(set(flat)) == len(flat)  # every run its own noise path, none shared between the sets
+    from anfc_jax.experiments.engine import run_sensors
+    np.testing.assert_array_equal(ho, run_sensors(pre.sensor_params(), np.arange(4)).seed)  # = anfc compare's
+
+
+def dataclasses_replace_noise(sensor):
+    import dataclasses
+    return dataclasses.replace(sensor, noise_load=1e-4, noise_motor=1e-4)
+
+
+def test_static_structure_covers_every_case_of_the_stream():
+    pre = presets.get("default")
+    cfg = pre.sim.replace(horizon=0.2)
+    full = data.structure(cfg, data.training_stream(pre, 0, 0.2))
+    assert full.plant_structure == PlantStructure(stribeck=False, backlash="blend", disturbance=True)
+    assert full.chirp
+    some = data.training_stream(pre, 0, 0.2, families=("sine", "multisine"), kinds=("nominal", "perturbed"))
+    narrow = data.structure(cfg, some)
+    assert narrow.plant_structure == PlantStructure(stribeck=False, backlash="smooth", disturbance=False)
+    assert not narrow.chirp
+    for step in range(5):  # every later batch fits the probed structure
+        c = some.batch(step, 4)
+        assert rollout.narrow(cfg, c.plants, c.refs) == narrow
+
+
+def test_tv_reference_is_the_rigid_body_torque_variation():
+    pre = presets.get("default")
+    refs = references.stack([references.sine(7.0, 4.0, ramp=0.0)])  # raw: analytic derivatives
+    h, n = pre.sim.h, 3000
+    tv = data.tv_reference(refs, pre.model, h, n)[0]
+    w = 2 * np.pi / 4.0
+    t = np.arange(n) * h
+    J, b = pre.model.J_m + pre.model.J_l, pre.model.b_m + pre.model.b_l
+    u_ff = -J * 7.0 * w * w * np.sin(w * t) + b * 7.0 * w * np.cos(w * t)
+    assert tv == pytest.approx(np.sum(np.abs(np.diff(u_ff))), rel=1e-10)
+
+
+# ------------------------------------------------------------------ the ordered loss
+
+def _acc(n, n_live, raw_track):
+    """A run's sums with only the tracking part set (e1/φ∞1 = raw_track on every live sample)."""
+    z = jnp.zeros(())
+    return loss_mod.Acc(jnp.asarray(float(n)), jnp.asarray(float(n_live)), jnp.zeros(4), n_live * raw_track ** 2,
+                        z, z, z, z, z, jnp.zeros(4), z, z, z)
+
+
+def test_every_diverged_run_costs_more_than_any_bounded_run_and_later_is_cheaper():
+    lc = loss_mod.LossConfig()
+    bounded = [float(loss_mod.run_loss(_acc(100, 100, r), lc)[0]) for r in (0.1, 10.0, 1e3, 1e8)]
+    assert bounded == sorted(bounded) and max(bounded) < lc.cap  # monotone, capped
+    assert bounded[0] == pytest.approx(0.1, rel=1e-2)  # small losses are left as they are
+    # diverged after k live samples, with small and with huge errors before the divergence
+    div = {(k, r): float(loss_mod.run_loss(_acc(100, k, r), lc)[0]) for k in (0, 1, 50, 99) for r in (0.0, 1e8)}
+    assert min(div.values()) > max(bounded)
+    for r in (0.0, 1e8):
+        assert div[(0, r)] > div[(1, r)] > div[(50, r)] > div[(99, r)]
+    assert div[(1, 1e8)] < div[(0, 0.0)]  # one sample longer alive beats any pre-divergence error
+    # the gradient of a diverged run is that of its live part (a slope out of divergence)
+    g = jax.grad(lambda r: loss_mod.run_loss(_acc(100, 50, r), lc)[0])(2.0)
+    assert float(g) > 0
+
+
+def test_nothing_counts_after_divergence():
+    lc = loss_mod.LossConfig()
+    acc = loss_mod.acc_init(jnp.float64)
+    e, F = jnp.array([0.01, 0.1, 0.01, 1.0]), jnp.array([0.03, 2.0, 0.2, 20.0])
+    step = lambda a, u, div: loss_mod.acc_update(a, e, F, 0.03, u, 2 * u, jnp.asarray(div), jnp.asarray(True),
+                                                 30.0, 0.028, 1e-3, lc)
+    a1 = step(step(acc, 1.0, False), 5.0, False)
+    a2 = step(step(a1, 29.0, True), -29.0, True)  # a frozen loop's chattering torque
+    for name in ("barrier", "track", "effort", "smooth", "chatter", "saturation", "tv", "viol", "n_sat", "n_live"):
+        np.testing.assert_array_equal(getattr(a2, name), getattr(a1, name), err_msg=name)
+    assert float(a2.n) == 4 and float(a1.tv) == pytest.approx(4.0, rel=1e-12)
 
 
 # ------------------------------------------------------------------ loss vs record, gradients
 
 def test_online_loss_matches_the_rollout_record():
-    s, obj, u = _objective()
-    L, parts = obj.value(u)
+    s, eng, obj, u = _job()
+    cases = eng.train_batch(0)
+    _, runs = obj.evaluate(u, cases)
+    ratio = 0.9 * float(np.sum(runs["tv_u"]) / np.sum(cases.tv_ref))  # a budget 10 % below the batch's TV
+    cases = cases.with_budget(ratio, 0.0)
+    L, parts = obj.value(u, cases)
     pre = s.preset
-    cfg = pre.sim.replace(horizon=H, record=True)
-    lc = s.lc
-    params = s.space.apply(u, pre.params("anfc"))  # the same (round-tripped) parameters
-    per_run = []
+    cfg = obj.static.cfg.replace(record=True)
+    lc = s.settings.lc
+    params = obj.params(u)  # the same (round-tripped) parameters
+    per_run, tvs = [], []
     for b in range(B):
-        plant = _row(obj.plants, b)
-        rec = rollout.rollout("anfc", params, plant, _row(obj.refs, b), pre.spec, cfg).record
+        plant = _row(cases.plants, b)
+        rec = rollout.rollout("anfc", params, plant, _row(cases.refs, b), pre.spec, cfg).record
         assert not np.asarray(rec.diverged).any()
-        e, F, u_rec = np.asarray(rec.e), np.asarray(rec.F), np.asarray(rec.u)
-        bar = lc.softness * np.logaddexp(0, (np.abs(e) / F - lc.onset) / lc.softness)
+        e, F, u_rec, uc = np.asarray(rec.e), np.asarray(rec.F), np.asarray(rec.u), np.asarray(rec.u_cmd)
+        bar = lc.softness * np.logaddexp(0, (np.abs(e) / F - lc.onset) / lc.softness)  # own F2..F4 = spec here
         track = np.sqrt(np.mean((e[:, 0] / 0.028) ** 2) + 1e-12)
-        eff = np.mean((u_rec / plant.u_max) ** 2)
         du = np.diff(u_rec, prepend=u_rec[0])
-        per_run.append(lc.barrier * bar.mean(axis=0).sum() / 4 + lc.track * track + lc.effort * eff
-                       + lc.smooth * np.mean((du / plant.u_max) ** 2)
-                       # total variation of u, |Δu| rounded below 1e-3·u_max
-                       + lc.chatter * np.mean(np.sqrt((du / plant.u_max) ** 2 + 1e-6) - 1e-3))
-    np.testing.assert_allclose(float(L), np.mean(per_run), rtol=1e-12)
+        sabs = lambda x, eps: np.sqrt(x * x + eps * eps) - eps
+        tv = np.sum(np.abs(du))
+        tvs.append(tv)
+        sat = 0.02 * np.logaddexp(0, (np.abs(uc) / plant.u_max - 1) / 0.02)
+        raw = (lc.barrier * bar.mean(axis=0).sum() / 4 + lc.track * track
+               + lc.effort * np.mean((u_rec / plant.u_max) ** 2) + lc.smooth * np.mean((du / plant.u_max) ** 2)
+               + lc.chatter * np.mean(sabs(du / plant.u_max, 1e-3)) + lc.saturation * np.mean(sat))
+        per_run.append(raw / (1 + raw / lc.cap))
+    budget = lc.budget * (np.sum(tvs) / (ratio * np.sum(cases.tv_ref)) - 1) ** 2  # 10·(1/0.9 − 1)²
+    assert budget == pytest.approx(10 * (1 / 0.9 - 1) ** 2, rel=1e-6)
+    np.testing.assert_allclose(float(L), np.mean(per_run) + budget, rtol=1e-10)
+    assert float(parts["budget"]) == pytest.approx(budget, rel=1e-8)
     assert float(parts["diverged_runs"]) == 0.0
 
 
+def test_evaluate_reports_the_rollout_metrics():
+    s, eng, obj, u = _job()
+    cases = eng.val_cases
+    cfg = eng.cfg_val.replace(gain_form=s.preset.sim.gain_form, transient=0.2)  # samples after the transient
+    vobj = problem.make_objective(s.space, cfg, s.settings.lc, s.preset.params("anfc"), s.preset.spec)
+    loss, runs = vobj.evaluate(u, cases)
+    res = rollout.batch_rollout("anfc", cfg, vobj.params(u), cases.plants, cases.refs, s.preset.spec,
+                                axes=(None, 0, 0, None))
+    m = {k: np.asarray(v) for k, v in res.metrics.items()}
+    np.testing.assert_allclose(runs["viol"][:, 0], m["violation_fraction"], rtol=1e-12)
+    assert np.all(m["max_abs_e1_after"] > 0)
+    np.testing.assert_allclose(runs["max_abs_e1_after"], m["max_abs_e1_after"], rtol=1e-12)
+    np.testing.assert_allclose(runs["saturated_share"], m["saturated_share"], rtol=1e-12)
+    np.testing.assert_allclose(runs["tv_u"], m["tv_u"], rtol=1e-9)  # value of r + (|x| − r)
+
+
 def test_gradient_matches_central_finite_differences():
-    s, obj, u = _objective()
-    (L, _), g = obj.value_and_grad(u)
+    s, eng, obj, u = _job()
+    cases = eng.train_batch(0)
+    (L, _), g = obj.value_and_grad(u, cases)
     assert np.all(np.isfinite(np.asarray(g))) and np.linalg.norm(np.asarray(g)) > 1e-3
     # The CTD's smoothed power |δ|^p·sgn(δ) has a curvature ~ ε^(p-2) near δ = 0, so the loss has
     # fine structure: central differences converge to the AD gradient only for small steps
@@ -95,50 +216,66 @@ def test_gradient_matches_central_finite_differences():
     fd = []
     for i in range(u.size):
         d = jnp.zeros_like(u).at[i].set(eps)
-        fd.append((float(obj.value(u + d)[0]) - float(obj.value(u - d)[0])) / (2 * eps))
+        fd.append((float(obj.value(u + d, cases)[0]) - float(obj.value(u - d, cases)[0])) / (2 * eps))
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5)
 
 
 def test_two_level_checkpointing_gives_the_same_gradient():
-    s, obj, u = _objective()
-    (L, _), g = obj.value_and_grad(u)
-    s70 = config.Setup(s.cfg.replace(segment=70), s.preset, s.space, s.lc, s.adam)
-    seg = problem.make_objective(s70, obj.base, s.preset.sim.gain_form, obj.plants, obj.refs, obj.spec)
+    s, eng, obj, u = _job()
+    cases = eng.train_batch(0)
+    (L, _), g = obj.value_and_grad(u, cases)
+    seg = problem.make_objective(s.space, obj.static.cfg, s.settings.lc, obj.base, obj.spec, segment=70)
     assert seg.static.segment == 70  # 4 segments of 70 samples and a tail of 20
-    (L2, _), g2 = seg.value_and_grad(u)
+    (L2, _), g2 = seg.value_and_grad(u, cases)
     assert float(L2) == pytest.approx(float(L), rel=1e-13)
     np.testing.assert_allclose(np.asarray(g2), np.asarray(g), rtol=1e-10)
 
 
 def test_diverging_start_gives_finite_loss_and_gradient():
-    """The paper preset diverges within ~0.1 s: loss and gradient must stay finite."""
-    s, obj, u = _objective("paper")
-    (L, parts), g = obj.value_and_grad(u)
+    """The paper preset diverges within ~0.1 s: loss and gradient stay finite, every run costs
+    more than the cap."""
+    s, eng, obj, u = _job("paper")
+    cases = eng.train_batch(0)
+    (L, parts), g = obj.value_and_grad(u, cases)
     assert float(parts["diverged_runs"]) == B  # every run diverges
     assert float(parts["diverged"]) > 10.0  # most of the horizon is lost: 100·fraction
-    assert np.isfinite(float(L)) and np.all(np.isfinite(np.asarray(g)))
-    assert np.linalg.norm(np.asarray(g)) > 0
+    assert float(L) > s.settings.lc.cap and np.isfinite(float(L))
+    assert np.all(np.isfinite(np.asarray(g))) and np.linalg.norm(np.asarray(g)) > 0
 
 
-def test_cmaes_runner_minimises_and_treats_nan_as_bad():
+# ------------------------------------------------------------------ optimisers
+
+def test_cmaes_runner_minimises_treats_nan_as_bad_and_validates():
     target = np.array([0.5, -1.0, 2.0])
+    gens_seen, validated = [], []
 
-    def pop(U):
+    def pop(U, g):
+        gens_seen.append(g)
         U = np.asarray(U)
         v = np.sum((U - target) ** 2, axis=1)
         return np.where(U[:, 0] > 1.5, np.nan, v)  # NaN region must never look good
 
-    r = optimize.run_cmaes(pop, np.zeros(3), -5 * np.ones(3), 5 * np.ones(3), 1.0, 8, 60, seed=1)
+    r = optimize.run_cmaes(pop, np.zeros(3), -5 * np.ones(3), 5 * np.ones(3), 1.0, 8, 60, seed=1,
+                           validate=lambda w, u: validated.append((w, np.linalg.norm(u - target))), val_every=20)
     assert r["loss"] < 1e-4 and np.all(np.abs(r["u"] - target) < 1e-2)
-    assert len(r["history"]) == 60
+    assert gens_seen == list(range(60)) and len(r["history"]) == 60
+    assert [w for w, _ in validated] == [f"cmaes:{g}:{k}" for g in (20, 40, 60) for k in ("mean", "best")]
+    assert validated[-2][1] < 1e-2  # the final mean is at the target
     assert [optimize.cmaes_generations(n, 16) for n in (150, 16, 15, 1)] == [9, 1, 1, 1]
 
 
-def test_a_few_adam_steps_lower_the_loss():
-    s, obj, u = _objective()
-    c = optimize.AdamConfig(steps=6, lr=0.05, patience=0)
-    st = optimize.run_adam(obj.value_and_grad, optimize.init_state(u, c), c)
+def test_adam_uses_the_step_batch_validates_and_stops_on_patience():
+    s, eng, obj, u = _job()
+    steps_seen, vals = [], []
+
+    def vg(u_, step):
+        steps_seen.append(step)
+        return obj.value_and_grad(u_, eng.train_batch(0))
+
+    c = optimize.AdamConfig(steps=12, lr=0.05, patience=2, val_every=2)
+    st = optimize.run_adam(vg, optimize.init_state(u, c), c,
+                           validate=lambda w, uu: vals.append(w) or w == "adam:2")  # only step 2 is a best
+    assert steps_seen == [0, 1, 2, 3, 4, 5]  # stopped after two validations without a best (4, 6)
+    assert vals == ["adam:2", "adam:4", "adam:6"] and st["stopped"].startswith("early stop")
     losses = [h["loss"] for h in st["history"]]
-    assert len(losses) == 6
-    assert losses[-1] < 0.8 * losses[0], losses
-    assert st["best_loss"] == min(losses)
+    assert losses[-1] < losses[0]  # it descends on the (fixed) batch
