@@ -66,16 +66,19 @@ def reference(ref, t, chirp=True):
 
 # ----------------------------------------------------------------------------- plant
 
-GENERIC = (True, "blend", True)  # (Stribeck hump, backlash kind, disturbances): every term computed
+GENERIC = (True, "blend", True, True)  # (Stribeck hump, backlash kind, disturbances, shaft damping): every term
 
 
 def plant_rhs(x, u, t, p, structure=GENERIC):
-    """ẋ of the two-inertia servo (SPEC §1) for x (B, 4).
+    """ẋ of the two-inertia servo (SPEC §1, shaft damping of docs/derivation.md §1) for x (B, 4).
 
-    ``structure`` = (stribeck, backlash, disturbance) leaves out terms that are zero in every
-    run, the work the JAX loop skips too (an honest competitor does the same work): no
-    Stribeck hump (Fs = Fc), "smooth" / "hard" backlash only, no disturbances."""
-    stribeck, backlash, disturbance = structure
+    ``structure`` = (stribeck, backlash, disturbance, shaft_damping) leaves out terms that are
+    zero in every run, the work the JAX loop skips too (an honest competitor does the same
+    work): no Stribeck hump (Fs = Fc), "smooth" / "hard" backlash only, no disturbances, no
+    c_s·(x4 − x2) (a 3-tuple keeps it). Leaving it out is refused if some c_s != 0."""
+    stribeck, backlash, disturbance, damping = (*structure, True)[:4]
+    if not damping and np.any(np.asarray(getattr(p, "c_s", 0.0)) != 0):
+        raise ValueError("plant_rhs: structure leaves out the shaft damping, but plant.c_s != 0")
     x1, x2, x3, x4 = x[:, 0], x[:, 1], x[:, 2], x[:, 3]
     d = x3 - x1
     smooth = lambda: d - p.alpha * np.tanh(0.5 * p.r * d)
@@ -83,6 +86,8 @@ def plant_rhs(x, u, t, p, structure=GENERIC):
     f = smooth() if backlash == "smooth" else hard() if backlash == "hard" else \
         (1.0 - p.deadzone) * smooth() + p.deadzone * hard()
     Ts = p.k * f
+    if damping:
+        Ts = Ts + p.c_s * (x4 - x2)
     if stribeck:
         Tfl = (p.Fc_l + (p.Fs_l - p.Fc_l) * np.exp(-(x2 / p.omega_s) ** 2)) * np.tanh(x2 / p.omega_c)
         Tfm = (p.Fc_m + (p.Fs_m - p.Fc_m) * np.exp(-(x4 / p.omega_s) ** 2)) * np.tanh(x4 / p.omega_c)
@@ -188,12 +193,17 @@ def dsc_law(p, ups, Phi, W, beta, x, t, xd, h, funnel_on, recovery, gain_form):
     W1Phi = np.sum(W[:, 0] * Phi, axis=-1)
     W2Phi = np.sum(W[:, 1] * Phi, axis=-1)
     a2 = x1 + (mdl.J_l / mdl.k) * (v2 + ups[:, 1] - W1Phi) + (mdl.b_l / mdl.k) * x2
+    damped = bool(np.any(mdl.c_s != 0))  # the model's shaft damping (left out where 0, as in the JAX loop)
+    if damped:
+        a2 = a2 - (mdl.c_s / mdl.k) * (x4 - x2)
     e3 = x3 - a2
     v3, _ = surface(2, e3)
     a3 = ups[:, 2] + v3
     e4 = x4 - a3
     v4, g4 = surface(3, e4)
     u = mdl.J_m * (v4 + ups[:, 3] - W2Phi) + mdl.b_m * x4 + mdl.k * (x3 - x1)
+    if damped:
+        u = u + mdl.c_s * (x4 - x2)
     return (u, np.stack([e1, e2, e3, e4], -1), np.stack([xd, a1, a2, a3], -1), g2, g4,
             np.stack(betas, -1))
 

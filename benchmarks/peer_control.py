@@ -48,7 +48,7 @@ def _plant_step(p, substeps: int, h: float):
     def rhs(x1, x2, x3, x4, u, t):
         d = x3 - x1
         f = (1.0 - dz) * (d - alpha * math.tanh(0.5 * r * d)) + dz * (d - min(max(d, -alpha), alpha))
-        Ts = k * f
+        Ts = k * f + P["c_s"] * (x4 - x2)
         d_l = P["dl_const"] + P["dl_amp"] * math.sin(two_pi * P["dl_freq"] * t) + P["dl_step"] * (t >= P["dl_t_step"])
         d_m = P["dm_const"] + P["dm_amp"] * math.sin(two_pi * P["dm_freq"] * t) + P["dm_step"] * (t >= P["dm_t_step"])
         Tfl = (P["Fc_l"] + (P["Fs_l"] - P["Fc_l"]) * math.exp(-(x2 / P["omega_s"]) ** 2)) * math.tanh(x2 / P["omega_c"])

@@ -243,7 +243,8 @@ def worker_check(cfg, dtype):
 def _numpy_structure(cfg):
     """The NumPy loop's keyword arguments for the structure of a narrowed SimConfig."""
     st = cfg.plant_structure
-    return {"structure": (st.stribeck, st.backlash, st.disturbance), "chirp": cfg.chirp, "ctd_m": cfg.ctd_m}
+    return {"structure": (st.stribeck, st.backlash, st.disturbance, st.shaft_damping), "chirp": cfg.chirp,
+            "ctd_m": cfg.ctd_m}
 
 
 def worker_numpy(cfg, dtype):

@@ -97,3 +97,24 @@ def test_current_step_equals_the_step_before_the_performance_work():
         assert v["carry"] <= 1e-15 and v["outputs"] <= 1e-15, (name, v)
     for r in res["runs"]:
         assert r["current_vs_original"] <= 1e-13 and r["metrics"] <= 1e-13, r
+
+
+def test_numpy_reference_has_the_shaft_damping():
+    """numpy_ref mirrors c_s in the plant (T_s + c_s·(x4 − x2)) and in the DSC law, and refuses a
+    structure that would leave a non-zero c_s out."""
+    p = presets.get("default")
+    sim = p.sim.replace(horizon=0.3)
+    refs = references.stack([references.paper_case("case1", p.ramp), references.sine(0.5, 0.5, ramp=p.ramp)])
+    plant = p.plant._replace(c_s=0.4)
+    params = p.params("anfc")._replace(aw=0.0)
+    params = params._replace(model=params.model._replace(c_s=0.3))
+    r = batch_rollout("anfc", sim, params, plant, refs, p.spec, axes=(None, None, 0, None))
+    run = lambda pl, q, **kw: nr.simulate(nr.to_numpy(q), nr.to_numpy(pl), nr.to_numpy(refs),  # noqa: E731
+                                          nr.to_numpy(p.spec), sim.n_steps, h=sim.h, substeps=sim.substeps,
+                                          gain_form=sim.gain_form, transient=sim.transient, **kw)
+    o = run(plant, params)
+    assert np.max(np.abs(np.asarray(r.x_final) - o.x)) <= 1e-9
+    undamped = run(plant._replace(c_s=0.0), params._replace(model=params.model._replace(c_s=0.0)))
+    assert np.max(np.abs(undamped.x - o.x)) > 1e-6  # the damping moved the runs
+    with pytest.raises(ValueError, match="c_s"):
+        run(plant, params, structure=(True, "blend", True, False))

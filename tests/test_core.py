@@ -24,7 +24,7 @@ def _plant_rhs_numpy(t, x, u, p: PlantParams):
     d = x3 - x1
     f_smooth = d - p.alpha * (2.0 / (1.0 + np.exp(-p.r * d)) - 1.0)
     f = (1 - p.deadzone) * f_smooth + p.deadzone * (np.sign(d) * max(abs(d) - p.alpha, 0.0))
-    Ts = p.k * f
+    Ts = p.k * f + p.c_s * (x4 - x2)  # spring with backlash, viscous damping on the twist rate
 
     def fr(w, Fc, Fs):
         return (Fc + (Fs - Fc) * np.exp(-(w / p.omega_s) ** 2)) * np.tanh(w / p.omega_c)
@@ -37,22 +37,23 @@ def _plant_rhs_numpy(t, x, u, p: PlantParams):
 
 @pytest.mark.parametrize("deadzone,sub", [(0.0, 64), (1.0, 128)])
 def test_plant_matches_solve_ivp(deadzone, sub):
-    # smooth disturbances only: a step inside a sample is a discontinuity neither integrator resolves
-    p = PlantParams(deadzone=deadzone, Fs_m=0.3, Fs_l=0.8, dl_amp=0.3, dl_freq=1.7, dm_const=0.1)
+    # smooth disturbances only: a step inside a sample is a discontinuity neither integrator resolves;
+    # shaft damping c_s = 0.3 N·m·s/rad (ζ ≈ 0.05 of the shaft mode) on both backlash kinds
+    p = PlantParams(deadzone=deadzone, Fs_m=0.3, Fs_l=0.8, dl_amp=0.3, dl_freq=1.7, dm_const=0.1, c_s=0.3)
     # tanh(ω/ω_c) with ω_c = 0.01 rad/s switches within ~2e-5 s: substeps must resolve that;
     # the hard dead zone has a kink at |Δ| = α where RK4 is only second order, hence more substeps
     h, n = 1e-3, 2000
     tk = np.arange(n) * h
     u_seq = 8.0 * np.sin(2 * np.pi * 1.3 * tk) + 3.0 * np.sign(np.sin(2 * np.pi * 0.7 * tk)) + 2.0
 
-    def body(x, k):
-        # = plant.step(x, u_k, t_k, h, sub, p), with the substeps in a loop instead of unrolled
+    def body(pp, x, k):
+        # = plant.step(x, u_k, t_k, h, sub, pp), with the substeps in a loop instead of unrolled
         u, dt = jnp.asarray(u_seq)[k], h / sub
-        x = jax.lax.fori_loop(0, sub, lambda j, xx: plant.step(xx, u, k * h + j * dt, dt, 1, p), x)
+        x = jax.lax.fori_loop(0, sub, lambda j, xx: plant.step(xx, u, k * h + j * dt, dt, 1, pp), x)
         return x, x
 
-    _, xs = jax.jit(lambda x0: jax.lax.scan(body, x0, jnp.arange(n)))(jnp.zeros(4))
-    xs = np.asarray(xs)
+    run = jax.jit(lambda pp: jax.lax.scan(lambda x, k: body(pp, x, k), jnp.zeros(4), jnp.arange(n))[1])
+    xs = np.asarray(run(p))
     x = np.zeros(4)
     err = 0.0
     for k in range(n):
@@ -62,6 +63,8 @@ def test_plant_matches_solve_ivp(deadzone, sub):
         err = max(err, float(np.max(np.abs(x - xs[k]))))
     assert np.max(np.abs(xs[:, 0])) > 0.05  # the load really moved through the backlash
     assert err <= 1e-6, err
+    # the damping acted: the same run without it is measurably elsewhere
+    assert np.max(np.abs(np.asarray(run(p._replace(c_s=0.0))) - xs)) > 1e3 * 1e-6
 
 
 def test_disturbance_step_and_sine():
@@ -346,12 +349,14 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default):
     narrowed program gives the same bits as the generic one, and the structure is right."""
     from anfc_jax.sim.rollout import make_rollout
 
-    assert plant.structure_of(default.plant) == plant.PlantStructure(False, "smooth", False)
+    assert plant.structure_of(default.plant) == plant.PlantStructure(False, "smooth", False, False)
     assert plant.structure_of(default.plant._replace(deadzone=1.0, dl_step=2.0)) == \
-        plant.PlantStructure(False, "hard", True)
+        plant.PlantStructure(False, "hard", True, False)
     stacked = jax.tree_util.tree_map(lambda *a: np.stack(a), default.plant, default.plant._replace(Fs_l=0.8,
                                                                                                    deadzone=0.5))
-    assert plant.structure_of(stacked) == plant.PlantStructure(True, "blend", False)  # any run decides
+    assert plant.structure_of(stacked) == plant.PlantStructure(True, "blend", False, False)  # any run decides
+    stacked = jax.tree_util.tree_map(lambda *a: np.stack(a), default.plant, default.plant._replace(c_s=0.1))
+    assert plant.structure_of(stacked) == plant.PlantStructure(False, "smooth", False, True)
     ref = references.paper_case("case1", default.ramp)
     cfg = default.sim.replace(horizon=0.3)
     # the reference's chirp: left out only when its amplitude is 0 in every run
@@ -360,13 +365,112 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default):
     assert not narrow(cfg, default.plant, ref).chirp and narrow(cfg, default.plant, chirp).chirp
     assert narrow(cfg, default.plant, references.stack([ref, chirp])).chirp
     assert narrow(cfg, default.plant, ref).plant_structure == plant.structure_of(default.plant)
-    for pl in (default.plant, default.plant._replace(deadzone=1.0, dl_amp=0.5, dl_freq=2.0, Fs_m=0.3)):
+    for pl in (default.plant, default.plant._replace(deadzone=1.0, dl_amp=0.5, dl_freq=2.0, Fs_m=0.3, c_s=0.2)):
         narrowed = rollout("anfc", default.params("anfc"), pl, ref, default.spec, cfg)
         # generic plant and reference structure; the CTD exponent static in both (compared below)
-        generic = make_rollout("anfc", cfg.replace(ctd_m=0.5))(default.params("anfc"), pl, ref, default.spec,
-                                                              jnp.zeros(4), None)
+        generic = make_rollout("anfc", cfg.replace(ctd_m=0.5, model_damping=False))(
+            default.params("anfc"), pl, ref, default.spec, jnp.zeros(4), None)
         for a, b in zip(jax.tree_util.tree_leaves(narrowed.record), jax.tree_util.tree_leaves(generic.record)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("controller", ["anfc", "anc", "pid"])
+def test_zero_shaft_damping_is_bitwise_the_program_without_it(default, controller):
+    """c_s = 0 in plant and model: rollout() compiles neither damping term (the program before c_s
+    existed), and a plant with its damping term and c_s = 0 (what traced plants get) gives the
+    same bits, on both paper cases in one vmapped batch. The law's terms with a model c_s = 0 are
+    not bitwise (the compiler contracts u's other terms differently): they are static structure."""
+    from anfc_jax.sim.rollout import make_rollout, narrow
+
+    refs = references.stack([references.paper_case("case1", default.ramp),
+                             references.paper_case("case2", default.ramp)])
+    P = default.params(controller)
+    cfg = narrow(default.sim.replace(horizon=0.3), default.plant, refs, P)
+    assert not cfg.plant_structure.shaft_damping and (controller == "pid") == cfg.model_damping
+    run = lambda c: jax.vmap(make_rollout(controller, c), in_axes=(None, None, 0, None, None, None))(  # noqa: E731
+        P, default.plant, refs, default.spec, jnp.zeros(4), None)
+    a = run(cfg)
+    b = run(cfg.replace(plant_structure=cfg.plant_structure._replace(shaft_damping=True)))
+    assert float(np.max(np.asarray(a.metrics["max_abs_e1"]))) > 1e-3  # the loops really ran
+    for x, y in zip(jax.tree_util.tree_leaves((a.record, a.metrics)), jax.tree_util.tree_leaves((b.record, b.metrics))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_model_damping_is_narrowed_only_where_every_model_c_s_is_zero(default):
+    from anfc_jax.sim.rollout import narrow
+
+    ref = references.paper_case("case1", default.ramp)
+    P = default.params("anfc")
+    damped = P._replace(model=P.model._replace(c_s=0.1))
+    stacked = jax.tree_util.tree_map(lambda *a: np.stack(a), P, damped)
+    assert not narrow(default.sim, default.plant, ref, P).model_damping
+    assert narrow(default.sim, default.plant, ref, damped).model_damping
+    assert narrow(default.sim, default.plant, ref, stacked).model_damping  # any run decides
+    assert narrow(default.sim, default.plant, ref).model_damping  # params not given: generic
+    assert not narrow(default.sim, default.plant, ref, model=P.model).model_damping  # the tuner's form
+    assert narrow(default.sim, default.plant, ref, P, model=damped.model).model_damping  # model decides
+    assert jax.jit(lambda c: narrow(default.sim, default.plant, ref, P._replace(
+        model=P.model._replace(c_s=c))).model_damping * 1.0)(0.0) == 1.0  # traced: generic
+
+
+def _ideal_damped_plant(c_s):
+    """The default model as a truth with shaft damping and nothing the model lacks (no backlash,
+    no friction): the DSC law's model terms can cancel it exactly."""
+    return PlantParams(alpha=0.0, r=0.0, Fc_m=0.0, Fc_l=0.0, Fs_m=0.0, Fs_l=0.0, c_s=c_s)
+
+
+def test_dsc_law_cancels_the_shaft_damping_exactly(default):
+    """docs/derivation.md §4: with model = plant, α2 makes the load accelerate as designed
+    (ẋ2 = v2 + υ2 − Ŵ1ᵀΦ when x3 = α2) and u makes the motor accelerate as designed
+    (ẋ4 = v4 + υ4 − Ŵ2ᵀΦ), shaft damping included; without the c_s terms both miss by exactly the
+    damping torque c_s·(x4 − x2) over the inertia (a wrong sign would miss by twice that)."""
+    from anfc_jax.sim.controllers import Measurement
+    from anfc_jax.sim.controllers.dsc import _law
+
+    c_s = 0.7
+    pl = _ideal_damped_plant(c_s)
+    P = default.params("anc")  # ANC: v_i = −k_i·e_i, so the designed accelerations are known
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x = rng.normal(size=4) * np.array([1.0, 5.0, 1.0, 5.0])
+        ups, W, Phi = rng.normal(size=4), rng.normal(size=(2, 6)), rng.normal(size=6)
+        meas = Measurement(0.0, jnp.asarray(x), rng.normal(), rng.normal(), jnp.inf)
+        misses = []
+        for model_c in (c_s, 0.0):
+            q = P._replace(model=P.model._replace(c_s=model_c))
+            law = _law(q, jnp.asarray(ups), jnp.asarray(Phi), jnp.asarray(W), jnp.zeros(4), jnp.zeros(4), meas,
+                       default.sim, funnel_on=False)
+            e, alphas = np.asarray(law.e), np.asarray(law.alphas)
+            load = plant.dynamics_components((x[0], x[1], alphas[2], x[3]), 0.0, 0.0, pl)[1]
+            motor = plant.dynamics_components(tuple(x), law.u, 0.0, pl)[3]
+            misses.append((float(load) - (-P.k[1] * e[1] + ups[1] - W[0] @ Phi),
+                           float(motor) - (-P.k[3] * e[3] + ups[3] - W[1] @ Phi)))
+        damping = c_s * (x[3] - x[1])
+        np.testing.assert_allclose(misses[0], 0.0, atol=1e-9 * (1.0 + abs(damping) / pl.J_m))
+        np.testing.assert_allclose(misses[1], (damping / pl.J_l, -damping / pl.J_m), rtol=1e-9)
+
+
+@pytest.mark.parametrize("controller", ["anfc", "anc"])
+def test_dsc_loop_with_the_damping_in_its_model_behaves_as_designed(default, controller):
+    """Closed loop, model = plant (c_s = 2 N·m·s/rad, ζ ≈ 0.3; no backlash or friction; Γ = 0): the
+    law with the c_s terms keeps the tracking error of the undamped loop (the designed error
+    dynamics) to well under 1 % of it, while the law without them, or with them of the wrong
+    sign, moves it several times as far."""
+    from anfc_jax.sim.rollout import batch_rollout
+
+    cfg = default.sim.replace(horizon=2.0)
+    ref = references.sine(0.5, 0.5, ramp=default.ramp)  # 2 Hz: the shaft twists enough to matter
+    P = default.params(controller)._replace(gamma=np.zeros(2))
+    runs = {"nominal": (0.0, 0.0), "matched": (2.0, 2.0), "deleted": (2.0, 0.0), "wrong sign": (2.0, -2.0)}
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: np.stack(a), *xs)  # noqa: E731
+    params = stack([P._replace(model=P.model._replace(c_s=c)) for _, c in runs.values()])
+    plants = stack([_ideal_damped_plant(c) for c, _ in runs.values()])
+    r = batch_rollout(controller, cfg, params, plants, ref, default.spec, axes=(0, 0, None, None))
+    assert not np.any(np.asarray(r.diverged))
+    e1 = dict(zip(runs, np.asarray(r.record.e[:, 1000:, 0])))  # after the 1 s ramp-in
+    dev = {name: float(np.max(np.abs(e1[name] - e1["nominal"]))) for name in runs}
+    assert dev["matched"] <= 0.01 * float(np.max(np.abs(e1["nominal"]))), dev
+    assert dev["deleted"] >= 4.0 * dev["matched"] and dev["wrong sign"] >= 4.0 * dev["matched"], dev
 
 
 def test_static_ctd_exponent_matches_the_traced_one(default):

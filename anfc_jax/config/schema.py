@@ -62,6 +62,7 @@ RULES: dict = {
         "plant_structure": flag(stored=False, doc="derived from the plant by rollout (static structure)"),
         "chirp": flag(stored=False, doc="derived from the reference by rollout (static structure)"),
         "ctd_m": flag(stored=False, doc="derived from the controller's CTD exponents by rollout (static structure)"),
+        "model_damping": flag(stored=False, doc="derived from the controller's model c_s by rollout (static structure)"),
     },
     PlantParams: {
         **{f: number("> 0", u) for f, u in (("J_m", "kg·m²"), ("J_l", "kg·m²"), ("k", "N·m/rad"),
@@ -69,12 +70,14 @@ RULES: dict = {
         **{f: number(">= 0", u) for f, u in (("b_m", "N·m·s/rad"), ("b_l", "N·m·s/rad"), ("alpha", "rad"),
                                              ("r", "1/rad"), ("Fc_m", "N·m"), ("Fc_l", "N·m"),
                                              ("Fs_m", "N·m"), ("Fs_l", "N·m"))},
+        "c_s": number(">= 0", "N·m·s/rad", doc="shaft damping, on the twist rate θ̇m − θ̇l"),
         "deadzone": number("in [0, 1]", note="0 = smooth backlash, 1 = hard dead zone"),
         **{f"{s}_{f}": number(rng, u) for s in ("dl", "dm") for f, rng, u in (
             ("const", "", "N·m"), ("amp", "", "N·m"), ("freq", ">= 0", "Hz"), ("step", "", "N·m"),
             ("t_step", ">= 0", "s"))},
     },
-    ModelParams: {f: number("> 0") for f in ("J_m", "J_l", "b_m", "b_l", "k")},
+    ModelParams: {**{f: number("> 0") for f in ("J_m", "J_l", "b_m", "b_l", "k")},
+                  "c_s": number(">= 0", "N·m·s/rad", doc="shaft damping of the model")},
     PIDParams: {
         "kp": number(">= 0", "N·m/rad"),
         "ki": number(">= 0", "N·m/(rad·s)"),

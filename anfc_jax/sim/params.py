@@ -43,6 +43,7 @@ class PlantParams(NamedTuple):
     dm_freq: float = 0.0  # Hz
     dm_step: float = 0.0  # N·m
     dm_t_step: float = 0.0  # s
+    c_s: float = 0.0  # N·m·s/rad, shaft damping: T_s = k·f(Δ) + c_s·(θ̇m − θ̇l)
 
 
 class ModelParams(NamedTuple):
@@ -53,6 +54,7 @@ class ModelParams(NamedTuple):
     b_m: float = 0.8  # N·m·s/rad
     b_l: float = 0.2  # N·m·s/rad
     k: float = 1000.0  # N·m/rad
+    c_s: float = 0.0  # N·m·s/rad, shaft damping (0: the paper's model)
 
 
 class ESNParams(NamedTuple):
@@ -122,6 +124,7 @@ class PlantStructure(NamedTuple):
     stribeck: bool = True  # some Fs != Fc: the e^(−(ω/ωs)²) hump
     backlash: str = "blend"  # "smooth" (deadzone = 0 everywhere), "hard" (= 1 everywhere) or "blend"
     disturbance: bool = True  # some disturbance coefficient != 0
+    shaft_damping: bool = True  # some c_s != 0: the c_s·(θ̇m − θ̇l) term of the shaft torque
 
 
 GENERIC = PlantStructure()
@@ -148,6 +151,8 @@ class SimConfig:
     chirp: bool = True  # the reference may have a chirp term (rollout() narrows it from the reference)
     ctd_m: Optional[float] = None  # CTD exponent m known to be this value in every CTD and run (rollout()
     # narrows it from concrete DSC params); None: m is read from the params (traced, differentiable)
+    model_damping: bool = True  # the DSC law has the [model] c_s terms (rollout() drops them when every
+    # concrete model c_s is 0; traced values keep them, and c_s = 0 then adds an exact 0)
 
     @property
     def n_steps(self) -> int:

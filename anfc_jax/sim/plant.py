@@ -25,7 +25,7 @@ def structure_of(plant: PlantParams) -> PlantStructure:
     backlash = "smooth" if np.all(dz == 0) else "hard" if np.all(dz == 1) else "blend"
     stribeck = bool(np.any(v["Fs_m"] != v["Fc_m"]) or np.any(v["Fs_l"] != v["Fc_l"]))
     disturbance = bool(any(np.any(v[f] != 0) for f in _DIST))
-    return PlantStructure(stribeck, backlash, disturbance)
+    return PlantStructure(stribeck, backlash, disturbance, bool(np.any(v["c_s"] != 0)))
 
 
 def smooth_backlash(delta, alpha, r):
@@ -39,7 +39,13 @@ def deadzone_backlash(delta, alpha):
 
 
 def shaft_torque(delta, p: PlantParams, backlash: str = "blend"):
-    """T_s = k·f(Δ), blending smooth (deadzone = 0) and hard (deadzone = 1) backlash."""
+    """The spring part k·f(Δ) of T_s, blending smooth (deadzone = 0) and hard (deadzone = 1) backlash.
+
+    The damping part c_s·(θ̇m − θ̇l) acts on the whole twist rate, inside the gap too (a viscous
+    coupling in parallel with the backlash spring, docs/derivation.md §1); ``dynamics_components``
+    adds it after every other term, so that a plant with c_s = 0 gives the same bits with and
+    without it (the same roundings and FMA contractions of the other terms).
+    """
     if backlash == "smooth":
         return p.k * smooth_backlash(delta, p.alpha, p.r)
     if backlash == "hard":
@@ -76,6 +82,9 @@ def dynamics_components(x, u, t, p: PlantParams, dist=None, st: PlantStructure =
     if st.disturbance:
         d_l, d_m = disturbances_at(t, p) if dist is None else dist
         dx2, dx4 = dx2 + d_l, dx4 + d_m
+    if st.shaft_damping:  # T_s = k·f(Δ) + c_s·Δ̇: the damping part, added last (see shaft_torque)
+        Tc = p.c_s * (x4 - x2)
+        dx2, dx4 = dx2 + Tc, dx4 - Tc
     return (x2, dx2 / p.J_l, x4, dx4 / p.J_m)
 
 

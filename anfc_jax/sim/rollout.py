@@ -218,15 +218,21 @@ def trim_reference(ref):
                         move_dx=take(ref.move_dx, keep_m))
 
 
-def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None) -> SimConfig:
+def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None) -> SimConfig:
     """``cfg`` with the static structure of concrete ``plant``, ``ref`` and controller ``params``
     (one run or a stacked batch): plant terms and the reference's chirp that are exactly zero
     in every run are left out of the program, which gives the same bits (x + 0·y = x); a CTD
     exponent m = 0.5 in every CTD and run is made static (its power from square roots, equal
-    to a few ulp). Traced values (inside jit, vmap or grad) keep the generic structure; a
-    structure already narrowed is kept."""
+    to a few ulp); a DSC model (``params.model``, or ``model`` where the params will be traced,
+    as in the tuner) with c_s = 0 in every run leaves the law's damping terms out: the program
+    before c_s existed (with them and c_s = 0 the law differs by an ulp now and then, since the
+    compiler contracts the other terms differently). Traced values (inside jit, vmap or grad)
+    keep the generic structure; a structure already narrowed is kept."""
     if cfg.plant_structure == GENERIC:
         cfg = cfg.replace(plant_structure=plant_mod.structure_of(plant))
+    mdl = getattr(params, "model", None) if model is None else model
+    if cfg.model_damping and _all_equal(getattr(mdl, "c_s", None), 0.0):
+        cfg = cfg.replace(model_damping=False)
     if cfg.chirp and _all_equal(ref.chirp_amp, 0.0):
         cfg = cfg.replace(chirp=False)
     if cfg.ctd_m is None and _all_equal(getattr(params, "m", None), ctd_mod.SQRT_CHAIN_M):

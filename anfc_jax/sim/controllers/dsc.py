@@ -63,12 +63,16 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
     e2 = x2 - a1
     v2, g2 = surface(1, e2)
     a2 = x1 + (mdl.J_l / mdl.k) * (v2 + ups[1] - esn.dot(W[0], Phi)) + (mdl.b_l / mdl.k) * x2
+    if cfg.model_damping:  # the model's shaft damping (static: rollout() drops it where every c_s is 0)
+        a2 = a2 - (mdl.c_s / mdl.k) * (x4 - x2)
     e3 = x3 - a2
     v3, _ = surface(2, e3)
     a3 = ups[2] + v3
     e4 = x4 - a3
     v4, g4 = surface(3, e4)
     u = mdl.J_m * (v4 + ups[3] - esn.dot(W[1], Phi)) + mdl.b_m * x4 + mdl.k * (x3 - x1)
+    if cfg.model_damping:
+        u = u + mdl.c_s * (x4 - x2)
     return _Law(u, jnp.stack([e1, e2, e3, e4]), jnp.stack([meas.xd, a1, a2, a3]), g2, g4,
                 jnp.stack(betas), jnp.stack(gains))
 
@@ -79,6 +83,8 @@ def _chi_step(p: DSCParams, chi, c, du, h):
     χ̇4 = −c4 χ4 + aw·Δu/J_m, χ̇3 = −c3 χ3 + χ4, χ̇2 = −c2 χ2 + (k/J_l)·χ3, χ̇1 = −c1 χ1 + χ2:
     the response of the nominal error dynamics to the clipped torque Δu = sat(u) − u, so that
     ē_i = e_i − χ_i evolves as if u had been applied. Innermost first (each χ_i sees the new χ_i+1).
+    The shaft damping c_s does not enter: α2 and u cancel c_s·(x4 − x2) at the measured speeds,
+    so it leaves no term in the error chain (docs/derivation.md §4b).
     """
     mdl = p.model
     q = p.aw * du / mdl.J_m
