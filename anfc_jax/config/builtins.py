@@ -107,20 +107,22 @@ def _realistic() -> Preset:
 # new user writes it: `[plant]` and `[model]` (model = plant), a torque limit sized for it, exact
 # sensors, and the controller tables of `default` (gains a tool must not rely on: the model-based
 # starts of anfc-tune are what make them work). Resonance ω_r = √(k(1/J_l + 1/J_m)), anti-resonance
-# ω_a = √(k/J_l):
+# ω_a = √(k/J_l). Each shaft has a small damping c_s = 2ζ·√(k·J_m·J_l/(J_m + J_l)) with ζ ≈ 0.02
+# of its shaft mode (rounded to two digits), in [plant] and [model]. Substeps: RK4 driven at the
+# resonance (friction off) stays within 1e-3 of each state's peak (benchmarks/servo_accuracy.py, docs/servos.md):
 #   light: 13× less total inertia, 3× stiffer shaft: ω_r ≈ 1789 rad/s (285 Hz), ω_a ≈ 447 rad/s (71 Hz)
 #   heavy: J_l/J_m = 100: ω_r ≈ 1005 rad/s (160 Hz), ω_a = 100 rad/s (15.9 Hz)
 #   soft:  a soft shaft on a heavy motor: ω_r ≈ 110 rad/s (17.4 Hz), ω_a ≈ 63 rad/s (10.1 Hz)
 _SERVOS = {
     "light": ("a light, stiff servo: 13x less inertia than the paper's, 3x stiffer shaft, 4 N.m limit",
-              dict(J_m=1e-3, J_l=1.5e-2, b_m=0.05, b_l=0.01, k=3000.0, alpha=0.005, r=400.0, Fc_m=0.02,
+              dict(J_m=1e-3, J_l=1.5e-2, b_m=0.05, b_l=0.01, k=3000.0, c_s=0.067, alpha=0.005, r=400.0, Fc_m=0.02,
                    Fc_l=0.04, Fs_m=0.02, Fs_l=0.04, u_max=4.0), 4),
     "heavy": ("a heavy load on a small motor: J_l/J_m = 100, anti-resonance 16 Hz, 40 N.m limit",
-              dict(J_m=4e-3, J_l=0.4, b_m=0.3, b_l=0.5, k=4000.0, alpha=0.01, r=200.0, Fc_m=0.1, Fc_l=1.0,
-                   Fs_m=0.1, Fs_l=1.0, u_max=40.0), 2),
+              dict(J_m=4e-3, J_l=0.4, b_m=0.3, b_l=0.5, k=4000.0, c_s=0.16, alpha=0.01, r=200.0, Fc_m=0.1,
+                   Fc_l=1.0, Fs_m=0.1, Fs_l=1.0, u_max=40.0), 4),
     "soft": ("a soft shaft on a heavy motor: anti-resonance 10 Hz, resonance 17 Hz, 20 N.m limit",
-             dict(J_m=0.05, J_l=0.1, b_m=0.5, b_l=0.1, k=400.0, alpha=0.02, r=100.0, Fc_m=0.3, Fc_l=0.3,
-                  Fs_m=0.3, Fs_l=0.3, u_max=20.0), 2),
+             dict(J_m=0.05, J_l=0.1, b_m=0.5, b_l=0.1, k=400.0, c_s=0.15, alpha=0.02, r=100.0, Fc_m=0.3,
+                  Fc_l=0.3, Fs_m=0.3, Fs_l=0.3, u_max=20.0), 2),
 }
 
 
