@@ -2,10 +2,11 @@
 
 Case i = (reference ``families.generate`` case i, plant draw ``plant_draws.generate`` case
 i); families cycle with i and plant kinds cycle with i // n_families, so every (family,
-kind) pair is equally represented. All three controllers share one sample time, horizon
-and divergence rule (the ANFC preset's ``[sim]``); each keeps its own preset's gain form,
-recovery switch, gains and nominal model. Violations of every controller are counted
-against the ANFC preset's first funnel F1.
+kind) pair is equally represented. Both scale with the servo of the ANFC preset (reference
+limits ``families.limits_of``, load steps as a share of its u_max). All three controllers
+share one sample time, horizon and divergence rule (the ANFC preset's ``[sim]``); each keeps
+its own preset's gain form, recovery switch, gains and nominal model. Violations of every
+controller are counted against the ANFC preset's first funnel F1.
 """
 from __future__ import annotations
 
@@ -60,6 +61,11 @@ class Resolved:
         return self.loaded["anfc"].plant
 
     @property
+    def limits(self) -> families.Limits:
+        """Reference limits of the servo the cases are drawn for (the ANFC preset's)."""
+        return families.limits_of(self.loaded["anfc"])
+
+    @property
     def sensor(self):
         """The ANFC preset's sensor numbers, used by every controller (None when ideal)."""
         a = self.loaded["anfc"]
@@ -111,7 +117,12 @@ def config_dict(r: Resolved) -> dict:
             "dtype": c.dtype,
             "sims": {k: dataclasses.asdict(v) for k, v in r.sims.items()},
             "presets": {k: presets.to_dict(p) for k, p in r.loaded.items()},
-            "bounds": {"V_MAX": families.V_MAX, "A_MAX": families.A_MAX}}
+            "bounds": _bounds(r.limits)}
+
+
+def _bounds(lim: families.Limits) -> dict:
+    """The reference limits as the fingerprint records them (no speed limit: None)."""
+    return {"V_MAX": lim.v_max if np.isfinite(lim.v_max) else None, "A_MAX": lim.a_max}
 
 
 
@@ -119,7 +130,7 @@ def config_dict(r: Resolved) -> dict:
 def case_inputs(r: Resolved, idx):
     """(stacked refs, stacked plants, meta rows) of case indices idx."""
     c = r.cfg
-    refs, fams = families.generate(idx, c.families, c.seed, r.horizon, r.ramp)
+    refs, fams = families.generate(idx, c.families, c.seed, r.horizon, r.ramp, r.limits)
     plants, kinds = plant_draws.generate(idx, c.plants, r.base_plant, c.variation_pct, c.seed,
                                          r.horizon, n_families=len(c.families))
     stacked = plant_draws.stack(plants)

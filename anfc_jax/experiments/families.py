@@ -14,28 +14,41 @@ Every reference starts from rest, x_d(0) = ẋ_d(0) = 0: the oscillating part is
 the ramp-in of ``references`` (T_r = ``ramp`` > 0; 0 gives the raw form, for which only p2p
 starts from rest) and moves start at t0 > 0. Derivatives stay exact (``references.value``
 is a JAX function of t). Each reference is then scaled down, if needed, so that its peak
-speed and acceleration over the horizon stay below ``V_MAX`` and ``A_MAX``: the default
-plant then needs at most ≈ (b_m + b_l)·V_MAX + (J_m + J_l)·A_MAX + friction ≈ 19 N·m of the
-30 N·m limit (the paper's 7·sin(2πt/4) needs 11 rad/s and 17 rad/s²).
+speed and acceleration over the horizon stay below the servo's ``Limits``. For the paper's
+servo (``PAPER_LIMITS``: 12 rad/s, 30 rad/s²) the default plant then needs at most
+≈ (b_m + b_l)·12 + (J_m + J_l)·30 + friction ≈ 19 N·m of the 30 N·m limit (the paper's
+7·sin(2πt/4) needs 11 rad/s and 17 rad/s²). ``servo_limits`` scales both limits to another
+servo so that a reference asks the same share of its torque limit of the rigid-body model.
 
 Case i of a seed draws from ``numpy.random.default_rng([seed, 0, i])``, so a reference does
 not depend on how a batch is chunked, and the same (seed, i) always gives the same signal.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..sim import references
+from ..sim.params import ModelParams, PlantParams
 from ..sim.references import RefParams
 from .names import check_names
 
 FAMILIES = ("sine", "multisine", "p2p", "chirp", "bandlimited")
-V_MAX = 12.0  # rad/s, peak reference speed
-A_MAX = 30.0  # rad/s², peak reference acceleration
+
+
+class Limits(NamedTuple):
+    """Peak reference speed and acceleration of a servo's cases."""
+
+    v_max: float  # rad/s (inf: no limit)
+    a_max: float  # rad/s²
+
+
+PAPER_LIMITS = Limits(12.0, 30.0)  # the paper's servo (ModelParams(), u_max = 30 N·m)
+V_MAX, A_MAX = PAPER_LIMITS  # rad/s, rad/s²: the paper servo's limits (kept for existing callers)
+_PAPER_MODEL, _PAPER_U_MAX = ModelParams(), PlantParams().u_max
 X_MAX = 10.0  # rad, nominal peak amplitude before the feasibility scaling
 GRID_DT = 2e-3  # s, grid on which peak speed and acceleration are measured
 
@@ -107,30 +120,62 @@ def peaks(refs: RefParams, horizon: float):
     return np.asarray(v), np.asarray(a)
 
 
+def servo_limits(model: ModelParams, u_max: float) -> Limits:
+    """The paper servo's limits scaled to a servo, from its rigid-body model and torque limit.
+
+    On the rigid body (J = J_m + J_l, b = b_m + b_l of ``model``) a reference at the limits asks
+    b·v_max of damping torque and J·a_max of inertial torque; both are kept at the share of
+    u_max that ``PAPER_LIMITS`` asks of the paper's servo (0.4 and 0.21), so
+
+        v_max = 12·(u_max/30)·(b_paper/b),   a_max = 30·(u_max/30)·(J_paper/J)
+
+    written as ratios to the paper servo, so that it gives exactly (12.0, 30.0) there. With
+    b = 0 the damping asks nothing and the speed is not limited (v_max = inf).
+    """
+    J, b, u = float(model.J_m) + float(model.J_l), float(model.b_m) + float(model.b_l), float(u_max)
+    if not (np.isfinite(J) and J > 0 and np.isfinite(b) and b >= 0):
+        raise ValueError(f"model must have J_m + J_l > 0 and b_m + b_l >= 0, got J = {J!r}, b = {b!r}")
+    if not (np.isfinite(u) and u > 0):
+        raise ValueError(f"u_max must be > 0, got {u_max!r}")
+    torque = u / _PAPER_U_MAX
+    J0, b0 = _PAPER_MODEL.J_m + _PAPER_MODEL.J_l, _PAPER_MODEL.b_m + _PAPER_MODEL.b_l
+    v = PAPER_LIMITS.v_max * (torque * (b0 / b)) if b > 0 else float("inf")
+    return Limits(v, PAPER_LIMITS.a_max * (torque * (J0 / J)))
+
+
+def limits_of(preset) -> Limits:
+    """``servo_limits`` of a preset: its ``[model]`` and its plant's torque limit."""
+    return servo_limits(preset.model, preset.plant.u_max)
+
+
 def family_of(i: int, families: Sequence[str]) -> str:
     """Case i cycles through the families (balanced counts)."""
     return families[i % len(families)]
 
 
 def generate(indices, families: Sequence[str] = FAMILIES, seed: int = 0, horizon: float = 20.0,
-             ramp: float = references.DEFAULT_RAMP) -> tuple[RefParams, list]:
-    """Stacked references for case indices (and their family names), feasibility-scaled.
+             ramp: float = references.DEFAULT_RAMP, limits: Limits = PAPER_LIMITS) -> tuple[RefParams, list]:
+    """Stacked references for case indices (and their family names), scaled into ``limits``
+    (those of the servo the cases are for: ``limits_of(preset)``).
 
-    Deterministic in (seed, i, families, horizon, ramp); independent of which other indices
-    are generated with it.
+    Deterministic in (seed, i, families, horizon, ramp, limits); independent of which other
+    indices are generated with it.
     """
     families = check_families(families)
     if not horizon > 0:
         raise ValueError(f"horizon must be > 0, got {horizon!r}")
     if not ramp >= 0:
         raise ValueError(f"ramp must be >= 0 (0 = raw), got {ramp!r}")
+    v_max, a_max = (float(x) for x in limits)
+    if not (v_max > 0 and np.isfinite(a_max) and a_max > 0):  # v_max = inf: no speed limit
+        raise ValueError(f"limits must have v_max > 0 and a finite a_max > 0, got {tuple(limits)!r}")
     idx = [int(i) for i in indices]
     fams = [family_of(i, families) for i in idx]
     raw = [_draw(f, np.random.default_rng([int(seed), 0, i]), float(horizon), float(ramp))
            for i, f in zip(idx, fams)]
     refs = references.stack(raw)
     v, a = peaks(refs, float(horizon))
-    s = np.minimum(1.0, np.minimum(V_MAX / np.maximum(v, 1e-300), A_MAX / np.maximum(a, 1e-300)))
+    s = np.minimum(1.0, np.minimum(v_max / np.maximum(v, 1e-300), a_max / np.maximum(a, 1e-300)))
     # round the scale so that tiny float differences in the peak search cannot leak into results
     s = np.floor(s * 1e6) / 1e6
     bs = s.reshape(-1)
@@ -141,9 +186,9 @@ def generate(indices, families: Sequence[str] = FAMILIES, seed: int = 0, horizon
 
 
 def generate_family(family: str, n: int, seed: int = 0, horizon: float = 20.0,
-                    ramp: float = references.DEFAULT_RAMP) -> RefParams:
+                    ramp: float = references.DEFAULT_RAMP, limits: Limits = PAPER_LIMITS) -> RefParams:
     """n references of one family (the cases of a single-family batch)."""
     if not (isinstance(n, int) and n >= 1):
         raise ValueError(f"n must be an integer >= 1, got {n!r}")
-    refs, _ = generate(range(n), (family,), seed, horizon, ramp)
+    refs, _ = generate(range(n), (family,), seed, horizon, ramp, limits)
     return refs

@@ -3,11 +3,14 @@
 Kinds (``PLANT_KINDS``):
 
 - ``nominal``: the base plant;
-- ``perturbed``: J_m, J_l, b_m, b_l, k, α and the Coulomb/static friction levels each
-  multiplied by an independent factor uniform in [1 − p, 1 + p] (p = ``variation_pct``/100);
-  r is rescaled with α so that r·α, the shape of the backlash, is kept (and r ≤ 2/α holds);
+- ``perturbed``: J_m, J_l, b_m, b_l, k, α, the Coulomb/static friction levels and the shaft
+  damping c_s each multiplied by an independent factor uniform in [1 − p, 1 + p]
+  (p = ``variation_pct``/100; c_s's factor is drawn after the others, so a plant's other
+  factors do not depend on it); r is rescaled with α so that r·α, the shape of the backlash,
+  is kept (and r ≤ 2/α holds);
 - ``deadzone``: the hard dead-zone backlash T_s = k·dz_α(Δ) instead of the smooth Eq. (2);
-- ``disturbance``: a load torque step of ±[1, 5] N·m at a time uniform in [0.3, 0.7]·horizon.
+- ``disturbance``: a load torque step of ±[1/30, 5/30]·u_max of the base plant (±[1, 5] N·m
+  for the paper's 30 N·m) at a time uniform in [0.3, 0.7]·horizon.
 
 Case i draws from ``numpy.random.default_rng([seed, 1, i])`` (independent of chunking).
 """
@@ -22,8 +25,9 @@ from ..config import schema
 from ..sim.params import PlantParams
 
 PLANT_KINDS = ("nominal", "perturbed", "deadzone", "disturbance")
-PERTURBED_FIELDS = ("J_m", "J_l", "b_m", "b_l", "k", "alpha", "Fc_m", "Fc_l")
-DIST_RANGE = (1.0, 5.0)  # N·m, |load torque step|
+PERTURBED_FIELDS = ("J_m", "J_l", "b_m", "b_l", "k", "alpha", "Fc_m", "Fc_l")  # then c_s, drawn last
+DIST_RANGE = (1.0, 5.0)  # N·m, |load torque step| for a plant with u_max = DIST_U_MAX
+DIST_U_MAX = 30.0  # N·m: the step scales with u_max/DIST_U_MAX (a share of the torque limit)
 DIST_TIME = (0.3, 0.7)  # fraction of the horizon
 
 
@@ -54,11 +58,13 @@ def draw(kind: str, rng: np.random.Generator, base: PlantParams, variation_pct: 
         kw["Fs_m"] = base.Fs_m * f["Fc_m"]
         kw["Fs_l"] = base.Fs_l * f["Fc_l"]
         kw["r"] = base.r / f["alpha"]
+        kw["c_s"] = base.c_s * rng.uniform(1.0 - p, 1.0 + p)
         return base._replace(**kw)
     if kind == "deadzone":
         return base._replace(deadzone=1.0)
     if kind == "disturbance":
-        amp = rng.choice([-1.0, 1.0]) * rng.uniform(*DIST_RANGE)
+        share = float(base.u_max) / DIST_U_MAX  # 1.0 exactly for 30 N·m: the paper servo's draws
+        amp = rng.choice([-1.0, 1.0]) * rng.uniform(DIST_RANGE[0] * share, DIST_RANGE[1] * share)
         return base._replace(dl_step=float(amp), dl_t_step=float(rng.uniform(*DIST_TIME) * horizon))
     raise ValueError(f"unknown plant draw {kind!r}; choose from {list(PLANT_KINDS)}")
 

@@ -2,8 +2,9 @@
 
 The TOML format, the points and how a point is applied to the presets live in
 ``sweep_config`` (its names are re-exported here). Case i = (point i // n_refs, reference
-i % n_refs): every point sees the same references; plant draws are applied on top of each
-point's plant. Statistics per point and controller are ``stats.SUMMARY_KEYS``.
+i % n_refs): every point sees the same references (scaled to the base ANFC preset's servo,
+``families.limits_of``); plant draws are applied on top of each point's plant (load steps as a
+share of that plant's u_max). Statistics per point and controller are ``stats.SUMMARY_KEYS``.
 """
 from __future__ import annotations
 
@@ -73,7 +74,8 @@ def case_inputs(r: Resolved, idx):
     """(stacked refs, stacked plants, meta rows, point of each case) of case indices idx."""
     sw = r.sw
     pt, j = idx // sw.n_refs, idx % sw.n_refs
-    refs, fams = families.generate(j, sw.families, sw.seed, r.horizon, r.ramp)
+    # every point sees the same references: scaled to the base ANFC preset's servo
+    refs, fams = families.generate(j, sw.families, sw.seed, r.horizon, r.ramp, families.limits_of(r.base["anfc"]))
     plants, kinds = [], []
     for p_i, j_i in zip(pt, j):
         pl, kd = plant_draws.generate([j_i], sw.plants, r.point_presets[p_i]["anfc"].plant,
