@@ -315,6 +315,8 @@ def _bad(d, field):
     ({"controller": {}}, "preset.controller"),
     ({"esn": {"rho": 1.2}}, "esn.rho"),
     ({"sim": {"gain_form": "fast"}}, "sim.gain_form"),
+    ({"plant": {"c_s": -0.1}}, "plant.c_s"),
+    ({"model": {"c_s": float("nan")}}, "model.c_s"),
 ])
 def test_bad_config_names_the_field(d, field):
     _bad(d, field)
