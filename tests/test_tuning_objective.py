@@ -90,15 +90,19 @@ def test_static_structure_covers_every_case_of_the_stream():
     pre = presets.get("default")
     cfg = pre.sim.replace(horizon=0.2)
     full = data.structure(cfg, data.training_stream(pre, 0, 0.2))
-    assert full.plant_structure == PlantStructure(stribeck=False, backlash="blend", disturbance=True)
-    assert full.chirp
+    assert full.plant_structure == PlantStructure(stribeck=False, backlash="blend", disturbance=True,
+                                                  shaft_damping=False)
+    assert full.chirp and not full.model_damping  # default: c_s = 0 in [plant] and [model]
     some = data.training_stream(pre, 0, 0.2, families=("sine", "multisine"), kinds=("nominal", "perturbed"))
     narrow = data.structure(cfg, some)
-    assert narrow.plant_structure == PlantStructure(stribeck=False, backlash="smooth", disturbance=False)
+    assert narrow.plant_structure == PlantStructure(stribeck=False, backlash="smooth", disturbance=False,
+                                                    shaft_damping=False)
     assert not narrow.chirp
     for step in range(5):  # every later batch fits the probed structure
         c = some.batch(step, 4)
-        assert rollout.narrow(cfg, c.plants, c.refs) == narrow
+        assert rollout.narrow(cfg, c.plants, c.refs, model=pre.model) == narrow
+    damped = data.structure(cfg, data.training_stream(presets.get("heavy"), 0, 0.2))  # c_s > 0 in both tables
+    assert damped.plant_structure.shaft_damping and damped.model_damping
 
 
 def test_tv_reference_is_the_rigid_body_torque_variation():

@@ -109,8 +109,7 @@ class Stream:
         """The cases ``indices`` (host arrays, budgets unset)."""
         idx = [int(i) for i in indices]
         pre = self.preset
-        lim = {"limits": limits_of(pre)} if hasattr(families, "limits_of") else {}  # TODO(merge servo): always
-        refs, _ = families.generate(idx, self.families, self.seed, self.horizon, pre.ramp, **lim)
+        refs, _ = families.generate(idx, self.families, self.seed, self.horizon, pre.ramp, limits=limits_of(pre))
         plants, _ = plant_draws.generate(idx, self.kinds, pre.plant, self.variation_pct, self.seed, self.horizon,
                                          n_families=self.n_families)
         sens = None if pre.sim.sensor.ideal else run_sensors(pre.sensor_params(), self.noise_base + np.asarray(idx))
@@ -132,11 +131,13 @@ class Stream:
 
 
 def structure(cfg, stream: Stream):
-    """``cfg`` narrowed to the static structure every case of ``stream`` fits (plant terms, chirp):
-    fixed once, so every fresh batch reuses one compiled program. A plant's structure depends
-    only on its kind and a reference's chirp only on its family, so the probe covers them all."""
+    """``cfg`` narrowed to the static structure every case of ``stream`` fits (plant terms, chirp)
+    and to the preset's [model] (the DSC law's shaft-damping terms; every start candidate keeps
+    that model): fixed once, so every fresh batch reuses one compiled program. A plant's
+    structure depends only on its kind and a reference's chirp only on its family, so the
+    probe covers them all."""
     p = stream.probe()
-    return narrow(cfg, p.plants, p.refs)
+    return narrow(cfg, p.plants, p.refs, model=stream.preset.model)
 
 
 def training_stream(preset, seed: int, horizon: float, fixed: bool = False, **kw) -> Stream:

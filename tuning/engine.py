@@ -103,7 +103,8 @@ class Engine:
         self.val_cases = data.validation_set(preset, s.seed, s.val_n, s.val_horizon, **kw)
         sim = preset.sim.replace(record=False, remat=False)
         self.cfg_train = data.structure(sim.replace(horizon=float(s.horizon)), self.stream)
-        self.cfg_val = narrow(sim.replace(horizon=float(s.val_horizon)), self.val_cases.plants, self.val_cases.refs)
+        self.cfg_val = narrow(sim.replace(horizon=float(s.val_horizon)), self.val_cases.plants, self.val_cases.refs,
+                              model=preset.model)
         self.val_cost = s.val_n * s.val_horizon / s.horizon  # one validation, in training-horizon rollouts
         self.state: dict = {"validations": [], "best": None, "rollouts": {}}
         self._budget = (math.inf, 0.0)  # (ratio, floor per second) of the per-run effort budgets

@@ -56,8 +56,7 @@ def sim_configs(base, tuned: dict, ho: HeldOut) -> dict:
 
 def cases(base, ho: HeldOut, idx):
     """(stacked refs, stacked plants, meta rows) of held-out case indices idx."""
-    lim = {"limits": families.limits_of(base)} if hasattr(families, "limits_of") else {}  # TODO(merge servo)
-    refs, fams = families.generate(idx, ho.families, ho.seed, ho.horizon, ho.ramp, **lim)
+    refs, fams = families.generate(idx, ho.families, ho.seed, ho.horizon, ho.ramp, limits=families.limits_of(base))
     plants, kinds = plant_draws.generate(idx, ho.plants, base.plant, ho.variation_pct, ho.seed, ho.horizon,
                                          n_families=len(ho.families))
     meta = [{"case": int(i), "family": f, "plant_kind": k} for i, f, k in zip(idx, fams, kinds)]
