@@ -20,6 +20,7 @@ from typing import Callable, Optional
 
 from anfc_jax import io
 from anfc_jax.config import presets
+from anfc_jax.config.fields import integer, number
 from anfc_jax.experiments import plant_draws
 from anfc_jax.sim import controllers
 
@@ -62,32 +63,23 @@ class StudyConfig:
         return c
 
 
-def _int(name, v, lo=1):
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ValueError(f"--{name} must be an integer >= {lo}, got {v!r}")
-
-
-def _pos(name, v):
-    if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
-        raise ValueError(f"--{name} must be a finite number > 0, got {v!r}")
+# one rule per option (the option constructors of anfc_jax.config.fields); None = the default
+RULES = {"n": integer(">= 1"), "seed": integer("in [0, 4294967295]"), "train_batch": integer(">= 1"),
+         "val_n": integer(">= 1"), "popsize": integer(">= 2", note="CMA-ES"), "repeats": integer(">= 1"),
+         "checkpoint_every": integer(">= 1"), "train_horizon": number("> 0", "s"), "sigma": number("> 0"),
+         "heldout_horizon": number("> 0", "s"), "val_horizon": number("> 0", "s")}
+FLAGS = {"heldout_horizon": "--horizon"}
 
 
 def validate(c: StudyConfig):
     """(config, preset, budget, held-out spec); ValueError naming the field before anything is written."""
-    _int("n", c.n)
-    _int("seed", c.seed, 0)
-    for name in ("train_batch", "val_n", "popsize", "repeats", "checkpoint_every"):
-        _int(name.replace("_", "-"), getattr(c, name))
-    if c.popsize < 2:
-        raise ValueError(f"--popsize must be >= 2 (CMA-ES), got {c.popsize}")
-    for name in ("train_horizon", "sigma"):
-        _pos(name.replace("_", "-"), getattr(c, name))
-    for name in ("heldout_horizon", "val_horizon"):
-        if getattr(c, name) is not None:
-            _pos(name.replace("_", "-"), getattr(c, name))
+    for name, rule in RULES.items():
+        v = getattr(c, name)
+        if v is not None or name not in ("heldout_horizon", "val_horizon"):
+            rule.check(FLAGS.get(name, "--" + name.replace("_", "-")), v)
     for ctl, rho in c.grad_cost_ratio:
         controllers.check(ctl, "--grad-cost-ratio: controller")
-        _pos(f"grad-cost-ratio {ctl}", rho)
+        number("> 0").check(f"--grad-cost-ratio {ctl}", rho)
     plant_draws.check_variation(c.variation_pct)
     budget = study_budget.Budget(c.budget_unit, c.budget).validate()
     pre = presets.load(c.preset).validate()
