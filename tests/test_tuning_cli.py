@@ -80,7 +80,7 @@ def test_outputs_of_a_run(ref_run):
         assert tuned.anfc.lam[1] == d.anfc.lam[1]  # only lam1_2 of the λ is tuned
     assert set(h["holdout"]["after"]) >= {"violation_rate_runs", "max_abs_e1_after_p95", "tv_u_mean", "diverged",
                                          "saturated_share_mean", "inner_violation_rate_runs"}
-    assert h["start"]["effort_basis"].startswith("1.5 x the preset")
+    assert h["start"]["effort_basis"].startswith("1.4 x the preset")
 
 
 def test_the_written_preset_scores_what_history_says(ref_run):

@@ -49,7 +49,7 @@ def test_constraints_and_the_selection_order():
 
 def test_effort_budget_from_the_preset_or_the_reference():
     c = select.Constraints()
-    assert select.effort_budget(_summary(), c)[0] == pytest.approx(150.0)  # 1.5 × the preset's TV(u)
+    assert select.effort_budget(_summary(), c)[0] == pytest.approx(140.0)  # 1.4 × the preset's TV(u)
     b, basis = select.effort_budget(_summary(diverged=2), c)  # an unusable preset: 3 × the reference's
     assert b == pytest.approx(240.0) and "reference" in basis
     assert select.effort_budget(_summary(saturated_share_mean=0.5), c)[0] == pytest.approx(240.0)

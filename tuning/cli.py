@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     a("--val-horizon", type=_opt_float, default=None, help="validation horizon in s (default: the preset's)")
     a("--val-every", type=_int, default=d.val_every, help="steps between validations (default: %(default)s)")
     a("--constraints", default=d.constraints,
-      help="diverged=0,f1=0.02,inner=0.02,saturation=0.001,effort=1.5,ref_effort=3 (limits of the selection)")
+      help="diverged=0,f1=0.02,inner=0.02,saturation=0.001,effort=1.4,ref_effort=3 (limits of the selection)")
     a("--lr", type=_float, default=None, help="Adam learning rate in log-units (default: "
                                              + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_LR.items()) + ")")
     a("--schedule", default=d.schedule, help="cosine | constant (default: %(default)s)")

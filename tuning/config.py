@@ -127,7 +127,7 @@ CONSTRAINT_KEYS = {"diverged": ("max_diverged", integer(">= 0")), "f1": ("max_f1
 
 
 def parse_constraints(text: str) -> select.Constraints:
-    """'f1=0.02,saturation=0.001,effort=1.5' -> Constraints."""
+    """'f1=0.02,saturation=0.001,effort=1.4' -> Constraints."""
     c = select.Constraints()
     kw = {}
     for item in (text or "").split(","):

@@ -37,7 +37,8 @@ class Constraints:
     max_f1_runs: float = 0.02  # share of runs with any sample outside F1
     max_inner_runs: float = 0.02  # share of runs outside one of F2..F4 (controllers with own funnels)
     max_saturated: float = 0.001  # mean share of samples at the torque limit
-    effort_factor: float = 1.5  # effort budget: × the preset's mean TV(u) on the validation set
+    effort_factor: float = 1.4  # effort budget: × the preset's mean TV(u) on the validation set (1.4: a
+    # margin for new cases; measured held-out/validation TV ratios of the selected points 1.00-1.02)
     ref_effort_factor: float = 3.0  # ... or × the rigid-body reference's, when the preset is unusable
 
     def replace(self, **kw) -> "Constraints":
