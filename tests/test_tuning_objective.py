@@ -185,8 +185,8 @@ def test_online_loss_matches_the_rollout_record():
                + lc.effort * np.mean((u_rec / plant.u_max) ** 2) + lc.smooth * np.mean((du / plant.u_max) ** 2)
                + lc.chatter * np.mean(sabs(du / plant.u_max, 1e-3)) + lc.saturation * np.mean(sat))
         per_run.append(raw / (1 + raw / lc.cap))
-    budget = lc.budget * (np.sum(tvs) / (ratio * np.sum(cases.tv_ref)) - 1) ** 2  # 10·(1/0.9 − 1)²
-    assert budget == pytest.approx(10 * (1 / 0.9 - 1) ** 2, rel=1e-6)
+    budget = lc.budget * (np.sum(tvs) / (0.9 * ratio * np.sum(cases.tv_ref)) - 1) ** 2  # onset 0.9 of it
+    assert budget == pytest.approx(100 * (1 / 0.81 - 1) ** 2, rel=1e-6)
     np.testing.assert_allclose(float(L), np.mean(per_run) + budget, rtol=1e-10)
     assert float(parts["budget"]) == pytest.approx(budget, rel=1e-8)
     assert float(parts["diverged_runs"]) == 0.0

@@ -18,7 +18,7 @@ Then the run's loss orders outcomes (issue 15):
     diverged run:  cap + W·lost + (W/(2n))·S/cap               lost = share of the n samples
                                                                after the divergence, W = ``diverged``
 
-The batch adds the effort budget, ``budget``·max(ΣTV/Σbudget − 1, 0)² over its runs
+The batch adds the effort budget, ``budget``·max(ΣTV/(0.9·Σbudget) − 1, 0)² over its runs
 (``Cases.tv_budget``: ratio·tv_ref + floor per run, set from the effort constraint): a batch
 penalty, like the constraint it mirrors (the mean TV(u) of the validation runs), so a run with
 little reference activity and a sensor-noise floor of torque activity cannot dominate it.
@@ -59,7 +59,7 @@ class LossConfig:
     smooth: float = 1e-3  # weight of mean (Δu/u_max)² per ms
     chatter: float = 1.0  # weight of mean |Δu|/u_max per ms (total variation of u)
     saturation: float = 10.0  # weight of the mean commanded torque beyond u_max (share of u_max)
-    budget: float = 10.0  # weight of max(TV(u)/budget − 1, 0)² per run
+    budget: float = 100.0  # weight of max(ΣTV(u)/(onset·Σbudget) − 1, 0)² over the batch
     diverged: float = 100.0  # W: a diverged run costs cap + W·(share of the horizon lost)
     width: float = 1.0  # weight of Σ max(log(φ∞_i/φ∞_i,start), 0)² over tuned funnel widths
     tracking: str = "rms"  # "rms" | "iae"
@@ -194,8 +194,10 @@ BOUNDED = ("barrier", "track", "effort", "smooth", "chatter", "saturation")
 
 
 def budget_penalty(tv, tv_budget, lc: LossConfig):
-    """``budget``·max(ΣTV/Σbudget − 1, 0)² over a batch (inf budgets: 0)."""
-    total = jnp.sum(jnp.where(jnp.isfinite(tv_budget), tv_budget, 0.0))
+    """``budget``·max(ΣTV/(onset·Σbudget) − 1, 0)² over a batch (inf budgets: 0). It starts at
+    ``onset`` (0.9) of the budget, as the barrier starts at 0.9 of the funnel, so the loss's
+    optimum lies inside the constraint the selection enforces."""
+    total = lc.onset * jnp.sum(jnp.where(jnp.isfinite(tv_budget), tv_budget, 0.0))
     finite = jnp.all(jnp.isfinite(tv_budget))
     over = jnp.maximum(jnp.sum(tv) / jnp.where(finite & (total > 0), total, 1.0) - 1.0, 0.0)
     return jnp.where(finite & (total > 0), lc.budget * jnp.square(over), 0.0)
