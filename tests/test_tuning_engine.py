@@ -139,3 +139,17 @@ def test_a_diverging_start_runs_the_global_stage():
     eng2.prepare()
     assert not eng2.needs_global()
     assert math.isfinite(eng2.state["start"]["effort_budget"])
+
+
+def test_a_servo_unlike_the_paper_starts_from_its_model():
+    """On the light servo the default preset's PID (tuned for the paper's servo, 30 N·m) saturates
+    or diverges; the model-based starts compete on validation and one of them is the start."""
+    s, eng = _engine(preset="light", controller="pid", params="kp,ki,kd", init="auto", val_horizon=2.0)
+    start = eng.prepare()
+    cands = eng.state["start"]["candidates"]
+    assert set(cands) == {"preset", "model@1", "model@0.7", "model@0.5", "model@0.35", "model@0.25"}
+    given = eng.state["start"]["given"]
+    assert set(given["verdict"]["violated"]) & {"diverged", "saturation"}  # the paper's PID on a 4 N·m servo
+    assert start.name.startswith("model@") and cands[start.name]["verdict"]["feasible"]
+    assert tuple(cands[start.name]["key"]) == min(tuple(c["key"]) for c in cands.values())
+    assert "3 x the rigid-body reference" in eng.state["start"]["effort_basis"]  # the preset is not usable
