@@ -277,9 +277,48 @@ def test_adam_uses_the_step_batch_validates_and_stops_on_patience():
         return obj.value_and_grad(u_, eng.train_batch(0))
 
     c = optimize.AdamConfig(steps=12, lr=0.05, patience=2, val_every=2)
-    st = optimize.run_adam(vg, optimize.init_state(u, c), c,
-                           validate=lambda w, uu: vals.append(w) or w == "adam:2")  # only step 2 is a best
+    st = optimize.run_adam(vg, optimize.init_state(u, c), c,  # only step 2 is a best
+                           validate=lambda w, uu: vals.append(w) or {"improved": w == "adam:2"})
     assert steps_seen == [0, 1, 2, 3, 4, 5]  # stopped after two validations without a best (4, 6)
     assert vals == ["adam:2", "adam:4", "adam:6"] and st["stopped"].startswith("early stop")
     losses = [h["loss"] for h in st["history"]]
     assert losses[-1] < losses[0]  # it descends on the (fixed) batch
+
+
+def test_adam_backs_off_to_the_best_point_with_half_the_step():
+    s, eng, obj, u = _job()
+    cases = eng.train_batch(0)
+    best = np.asarray(u) + 0.01
+    seen = []
+
+    def validate(w, uu):
+        seen.append((w, np.asarray(uu).copy()))
+        return {"improved": False, "backoff": best if w in ("adam:2", "adam:4") else None}
+
+    c = optimize.AdamConfig(steps=6, lr=0.05, patience=0, val_every=2, max_backoffs=1)
+    st = optimize.run_adam(lambda uu, k: obj.value_and_grad(uu, cases), optimize.init_state(u, c), c,
+                           validate=validate)
+    assert st["lr_scale"] == 0.5  # one back-off allowed: the second request is ignored
+    assert [h.get("backoff") for h in st["history"]] == [None, 0.5, None, None, None, None]
+    step2 = st["history"][2]  # the step after the back-off starts from the best point
+    (L, _), _ = obj.value_and_grad(jnp.asarray(best), cases)
+    assert step2["loss"] == pytest.approx(float(L), rel=1e-12)
+    d3 = np.abs(seen[1][1] - best).max()  # two steps of half the rate from the best point
+    d1 = np.abs(seen[0][1] - np.asarray(u)).max()
+    assert d3 < 0.75 * d1
+
+
+@pytest.mark.slow
+def test_a_bounded_batch_is_never_counted_as_diverged_once_compiled():
+    """Regression: 1 − n_live/n, once compiled inside the vmapped value_and_grad, came out 1e-16
+    instead of 0 for the light servo's 6000-sample runs, and every bounded batch then cost the
+    cap (100). Divergence is decided on the sample counts."""
+    c = config.TuneConfig(preset="light", controller="anfc", init="model", val_n=1, val_horizon=0.5)
+    s = config.validate(c)
+    eng = Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
+    name, p, gf = eng.candidates()[0]
+    obj = eng.objective(p, gf, validation=False)
+    u = jnp.asarray(s.space.encode(p))
+    (L, parts), _ = obj.value_and_grad(u, eng.train_batch(0))
+    assert float(parts["diverged_runs"]) == 0 and float(parts["diverged"]) == 0.0
+    assert float(L) < 1.0  # the tracking part of a working start, not the cap

@@ -294,11 +294,22 @@ class Engine:
             bar.set_postfix_str(f"loss={rec['loss']:.4g} |g|={rec['grad_norm']:.2g} "
                                 f"val={b['loss']:.4g}")
 
-        st = optimize.run_adam(vg, st, c, validate=lambda w, u: self.validate(start.val, u, w)["improved"],
+        st = optimize.run_adam(vg, st, c, validate=lambda w, u: self._adam_verdict(start, u, w),
                                stop_after=stop_after, on_step=on_step, checkpoint=checkpoint,
                                checkpoint_every=checkpoint_every)
         bar.close()
         return st
+
+    BACKOFF = ("diverged", "saturation", "effort")  # constraints whose breach sends Adam back
+
+    def _adam_verdict(self, start: Start, u, where: str) -> dict:
+        """Validate an Adam iterate; back off to the best point when the iterate breaks one of
+        ``BACKOFF`` that the best point meets (it crossed into divergence, saturation or chatter)."""
+        rec = self.validate(start.val, u, where)
+        best = self.state["best"]
+        broken = set(rec["verdict"]["violated"]) & set(self.BACKOFF)
+        back = bool(broken - set(best["verdict"]["violated"])) and not rec["improved"]
+        return {"improved": rec["improved"], "backoff": best["u"] if back else None}
 
     def local_cmaes(self, start: Start) -> dict:
         if "cmaes" not in self.state:

@@ -208,9 +208,11 @@ def run_loss(acc: Acc, lc: LossConfig):
     p = parts(acc, lc)
     raw = sum(p[k] for k in BOUNDED)
     S = raw / (1.0 + raw / lc.cap)
-    lost = 1.0 - acc.n_live / jnp.maximum(acc.n, 1.0)
+    n = jnp.maximum(acc.n, 1.0)
+    diverged = acc.n_live < acc.n  # counts of whole samples: exact (1 − n_live/n is not, once compiled)
+    lost = jnp.where(diverged, (acc.n - acc.n_live) / n, 0.0)
     W = lc.diverged
-    ordered = jnp.where(lost > 0, lc.cap + W * lost + (W / (2.0 * jnp.maximum(acc.n, 1.0))) * S / lc.cap, S)
+    ordered = jnp.where(diverged, lc.cap + W * lost + (W / (2.0 * n)) * S / lc.cap, S)
     p["diverged"] = W * lost
     return S + jax.lax.stop_gradient(ordered - S), p, lost
 

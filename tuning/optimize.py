@@ -4,8 +4,11 @@ Adam: ``zero_nans`` → ``clip_by_global_norm`` → ``adam(schedule)``; the sche
 decay to 10 % of the rate over the planned steps (or constant). Step s sees minibatch s of
 the training stream (``value_and_grad(u, s)``). Every ``val_every`` steps (and after the last)
 the current point goes to ``validate(where, u)``, which scores it on the validation set and
-says whether it is the best validated point so far; Adam stops early after ``patience``
-validations without a new best. The state (step, u, optimiser state, history) is a plain
+says whether it is the best validated point so far, and whether to back off: when a validated
+iterate breaks a constraint the best point meets (it crossed into divergence, saturation or
+chatter beyond the effort budget), Adam restarts from the best validated point with half the
+step size (at most ``max_backoffs`` times; its moments start again). Adam stops early after
+``patience`` validations without a new best. The state (step, u, optimiser state, history) is a plain
 dict of arrays so that a checkpoint restores it exactly and a resumed run is bit-identical.
 
 CMA-ES (``cmaes`` package, ask/tell, NumPy): generation g scores its whole population in one
@@ -36,6 +39,7 @@ class AdamConfig:
     clip: float = 1.0  # global gradient-norm clip
     patience: int = 5  # early stop after this many validations without a new best (0 = never)
     val_every: int = 10  # steps between validations
+    max_backoffs: int = 4  # restarts from the best validated point with half the step (0 = never)
 
 
 def make_optimizer(c: AdamConfig) -> optax.GradientTransformation:
@@ -52,10 +56,10 @@ def init_state(u0, c: AdamConfig) -> dict:
     opt = make_optimizer(c)
     u0 = jnp.asarray(u0)
     return {"step": 0, "u": u0, "opt": opt.init(u0), "since_best": 0, "history": [], "elapsed": 0.0,
-            "stopped": ""}
+            "stopped": "", "lr_scale": 1.0}
 
 
-META = ("step", "since_best", "history", "elapsed", "stopped")  # the JSON part of an Adam state
+META = ("step", "since_best", "history", "elapsed", "stopped", "lr_scale")  # the JSON part of an Adam state
 
 
 def state_to_arrays(s: dict) -> dict:
@@ -72,7 +76,8 @@ def state_from_arrays(arrays: dict, meta: dict, c: AdamConfig) -> dict:
     new = [jnp.asarray(arrays[f"opt_{i}"], dtype=jnp.asarray(l).dtype) for i, l in enumerate(leaves)]
     return {"step": int(meta["step"]), "u": u, "opt": jax.tree_util.tree_unflatten(treedef, new),
             "since_best": int(meta["since_best"]), "history": list(meta["history"]),
-            "elapsed": float(meta["elapsed"]), "stopped": str(meta.get("stopped", ""))}
+            "elapsed": float(meta["elapsed"]), "stopped": str(meta.get("stopped", "")),
+            "lr_scale": float(meta.get("lr_scale", 1.0))}
 
 
 @functools.lru_cache(maxsize=16)
@@ -81,9 +86,9 @@ def _update_fn(c: AdamConfig):
     opt = make_optimizer(c)
 
     @jax.jit
-    def update(u, opt_state, g):
+    def update(u, opt_state, g, scale):
         upd, opt_state = opt.update(g, opt_state, u)
-        return optax.apply_updates(u, upd), opt_state
+        return optax.apply_updates(u, jax.tree_util.tree_map(lambda x: scale * x, upd)), opt_state
 
     return update
 
@@ -94,9 +99,10 @@ def run_adam(value_and_grad: Callable, s: dict, c: AdamConfig, validate: Optiona
     """Adam from state s until c.steps, early stop, or ``stop_after`` steps in this call.
 
     value_and_grad(u, step) -> ((loss, parts), grad) on that step's minibatch. The loss
-    recorded at step i is that of the point *before* update i. ``validate(where, u) -> bool``
-    (True: a new best validated point) runs after every ``c.val_every`` updates and after the
-    last one; a checkpoint is written after each validation (and every ``checkpoint_every``)."""
+    recorded at step i is that of the point *before* update i. ``validate(where, u)`` runs after
+    every ``c.val_every`` updates and after the last one and returns {"improved": a new best
+    validated point, "backoff": the best point's u to restart from, or None}; a checkpoint is
+    written after each validation (and every ``checkpoint_every``)."""
     update = _update_fn(c)
     done_here = 0
     t_start = time.perf_counter() - s["elapsed"]
@@ -109,16 +115,22 @@ def run_adam(value_and_grad: Callable, s: dict, c: AdamConfig, validate: Optiona
         finite = bool(jnp.all(jnp.isfinite(g))) and math.isfinite(loss)
         rec = {"step": s["step"], "loss": loss, **{k: float(v) for k, v in parts.items()},
                "grad_norm": gnorm, "grad_finite": finite}
-        s["u"], s["opt"] = update(s["u"], s["opt"], g)
+        s["u"], s["opt"] = update(s["u"], s["opt"], g, s["lr_scale"])
         s["step"] += 1
         done_here += 1
         validated = False
         if validate is not None and (s["step"] % c.val_every == 0 or s["step"] >= c.steps):
             validated = True
-            if validate(f"adam:{s['step']}", np.asarray(s["u"])):
+            v = validate(f"adam:{s['step']}", np.asarray(s["u"]))
+            if v["improved"]:
                 s["since_best"] = 0
             else:
                 s["since_best"] += 1
+            if v.get("backoff") is not None and s["lr_scale"] > 0.5 ** c.max_backoffs and s["step"] < c.steps:
+                s["u"] = jnp.asarray(v["backoff"], jnp.result_type(s["u"]))
+                s["opt"] = make_optimizer(c).init(s["u"])
+                s["lr_scale"] *= 0.5
+                rec["backoff"] = s["lr_scale"]
             if c.patience and s["since_best"] >= c.patience:
                 s["stopped"] = f"early stop: no better validated point in {c.patience} validations"
         s["elapsed"] = time.perf_counter() - t_start
