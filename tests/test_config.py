@@ -5,6 +5,7 @@ value; every built-in preset (and presets with awkward strings and random valid 
 round-trip through the TOML writer to an equal preset.
 """
 import dataclasses
+import os
 import tomllib
 
 import hypothesis.strategies as st
@@ -228,6 +229,37 @@ def test_awkward_description_and_unequal_lam_rows_round_trip(tmp_path):
     assert d["anc"]["lam"] == [1.5, 12.0, 15.0, 8.0]  # identical rows collapse to one row
     assert "lam = [1.5, 12.0, 15.0, 8.0]\n" in text  # and numbers stay on one line
     assert _round_trip(p, tmp_path) == p
+
+
+def test_a_preset_file_as_base_is_found_next_to_the_file_that_names_it(tmp_path, monkeypatch):
+    """base = "my_servo.toml" is read relative to the including file (not the working folder),
+    files may chain, and a file that includes itself through others is refused."""
+    (tmp_path / "servos").mkdir()
+    (tmp_path / "servos" / "my_servo.toml").write_text('base = "paper"\n[plant]\nJ_l = 0.3\n')
+    (tmp_path / "servos" / "tuned.toml").write_text('base = "my_servo.toml"\n[pid]\nkp = 50.0\n')
+    monkeypatch.chdir(tmp_path)  # the working folder holds no my_servo.toml
+    p = presets.load(str(tmp_path / "servos" / "tuned.toml"))
+    want = presets.get("paper")
+    assert p.plant == want.plant._replace(J_l=0.3) and p.pid == want.pid._replace(kp=50.0)
+    assert p.anfc == want.anfc and p.sim == want.sim
+    d = {"base": "servos/my_servo.toml", "pid": {"kp": 7.0}}  # a dict without a file: the working folder
+    assert presets.from_dict(d).plant.J_l == 0.3
+    (tmp_path / "servos" / "a.toml").write_text('base = "b.toml"\n')
+    (tmp_path / "servos" / "b.toml").write_text('base = "a.toml"\n')
+    (tmp_path / "servos" / "self.toml").write_text('base = "self.toml"\n')
+    for name, chain in (("a.toml", ("a.toml", "b.toml", "a.toml")), ("self.toml", ("self.toml", "self.toml"))):
+        with pytest.raises(ValueError) as exc:
+            presets.load(str(tmp_path / "servos" / name))
+        msg = str(exc.value)
+        assert msg.startswith("base: preset files include each other in a cycle: "), msg
+        assert [os.path.basename(f) for f in msg.split(": ")[-1].split(" -> ")] == list(chain), msg
+    (tmp_path / "servos" / "m.toml").write_text('base = "missing.toml"\n')
+    with pytest.raises(ValueError, match=r"^base 'missing.toml': cannot read preset file .*servos/missing.toml"):
+        presets.load(str(tmp_path / "servos" / "m.toml"))
+    (tmp_path / "servos" / "bad.toml").write_text('[plant]\nJ_l = -1.0\n')
+    (tmp_path / "servos" / "on_bad.toml").write_text('base = "bad.toml"\n')
+    with pytest.raises(ValueError, match=r"^base 'bad.toml': plant.J_l must be > 0, got -1.0$"):
+        presets.load(str(tmp_path / "servos" / "on_bad.toml"))
 
 
 def test_tuned_values_as_numpy_scalars_are_written_as_plain_numbers():

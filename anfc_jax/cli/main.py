@@ -29,7 +29,7 @@ def _with_horizon(p: presets.Preset, horizon) -> presets.Preset:
         except ValueError as exc:
             raise ValueError(f"--horizon: {exc}") from None
         p = p.replace(sim=p.sim.replace(horizon=h))
-    return p.validate()
+    return schema.validate(p)
 
 
 def _summary(m: dict, controller: str, transient: float) -> dict:
@@ -138,7 +138,7 @@ def _load_config(args):
         raise ValueError(f"--config {args.config!r} is not valid TOML: {exc}") from None
     spec = run.parse_run(d.pop("run", {}), args.controller, args.case)
     base = presets.load(args.preset) if args.preset != "default" else None
-    return _with_horizon(presets.from_dict(d, base), args.horizon), spec
+    return _with_horizon(presets.from_dict(d, base, origin=args.config), args.horizon), spec
 
 
 def cmd_simulate(args) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from ..sim.params import GAIN_FORMS, ModelParams, PIDParams, PlantParams, SimConfig
-from .presets import DSCSpec, ESNSpec, Preset, SensorSpec
+from .spec import DSCSpec, ESNSpec, Preset, SensorSpec
 
 _PAPER_LAM = ((1.5, 12.0, 15.0, 8.0),) * 4
 _PHI_INF = (0.028, 2.0, 0.2, 20.0)

@@ -29,18 +29,44 @@ def get(name: str) -> Preset:
         raise ValueError(f"unknown preset {name!r}; choose one of {names()} or give a .toml path") from None
 
 
+def _is_path(name: str) -> bool:
+    return name.endswith(".toml") or os.path.sep in name or os.path.exists(name)
+
+
 def load(name_or_path: str) -> Preset:
     """A built-in preset by name, or a preset TOML file by path."""
-    if name_or_path in BUILTIN:
+    if name_or_path in BUILTIN or not _is_path(name_or_path):
         return get(name_or_path)
-    if name_or_path.endswith(".toml") or os.path.sep in name_or_path or os.path.exists(name_or_path):
-        return from_toml_file(name_or_path)
-    return get(name_or_path)
+    return from_toml_file(name_or_path)
 
 
-def from_dict(d: dict, base: Preset | None = None) -> Preset:
-    """Build and validate a preset; missing keys are taken from ``base`` (default: ``default``)."""
-    return schema.parse_preset(d, base)
+def _base(name: str, origin: str | None, chain: tuple) -> Preset:
+    """The preset a ``base`` key names: a built-in name, or a preset file, relative to the
+    folder of the file that includes it (``origin``; the working folder without one)."""
+    if name in BUILTIN:
+        return get(name)
+    path = name if origin is None or os.path.isabs(name) else os.path.join(os.path.dirname(origin), name)
+    if not (name.endswith(".toml") or os.path.sep in name or os.path.exists(path)):
+        raise ValueError(f"base: unknown preset {name!r}; choose one of {names()} or give a .toml path")
+    if os.path.realpath(path) in chain:
+        files = [*chain[chain.index(os.path.realpath(path)):], os.path.realpath(path)]
+        raise ValueError(f"base: preset files include each other in a cycle: {' -> '.join(files)}")
+    try:
+        return from_toml_file(path, _chain=chain)
+    except ValueError as exc:
+        msg = str(exc)
+        raise ValueError(msg if msg.startswith("base: preset files include") else f"base {name!r}: {msg}") from None
+
+
+def from_dict(d: dict, base: Preset | None = None, origin: str | None = None, _chain: tuple = ()) -> Preset:
+    """Build and validate a preset; missing keys are taken from ``base`` (default: the preset
+    that ``d["base"]`` names, else ``default``). ``base`` in ``d`` is a built-in name or the
+    path of a preset file, relative to ``origin`` (the file ``d`` was read from); files that
+    include each other in a cycle are refused."""
+    schema.check_table("preset", d)
+    if "base" in d:
+        base = _base(schema.TOP["base"].check("base", d["base"]), origin, _chain)
+    return schema.parse_preset(d, base or get("default"))
 
 
 def to_dict(p: Preset) -> dict:
@@ -48,16 +74,18 @@ def to_dict(p: Preset) -> dict:
     return schema.to_dict(p)
 
 
-def from_toml(text: str, source: str = "<string>") -> Preset:
+def from_toml(text: str, source: str = "<string>", _chain: tuple = ()) -> Preset:
+    """A preset from TOML text; ``source`` names it in messages and, when it is a file's path,
+    is the folder a relative ``base`` file is found in."""
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{source}: not valid TOML: {exc}") from None
-    return from_dict(d)
+    return from_dict(d, origin=None if source.startswith("<") else source, _chain=_chain)
 
 
-def from_toml_file(path: str) -> Preset:
-    return from_toml(io.read_text(path, "preset file"), path)
+def from_toml_file(path: str, _chain: tuple = ()) -> Preset:
+    return from_toml(io.read_text(path, "preset file"), path, (*_chain, os.path.realpath(path)))
 
 
 # tomli-w writes every array one entry per line; arrays of numbers (and of such arrays) are put

@@ -19,8 +19,8 @@ API (presets, ``anfc simulate``'s [run], sweeps, ``anfc-tune`` options and studi
                                PlantParams, a SimConfig, ...) and its cross-field checks; ``where``
                                replaces the section in messages ("plant draw 3 (perturbed)")
     cross_check(section, values, where=None)   r <= 2/alpha, horizon >= h, transient < horizon
-    parse_preset(d, base=None) -> Preset       a TOML dict over ``base`` (or its ``base`` key,
-                               default "default"); unknown keys, wrong kinds and ranges raise
+    parse_preset(d, base) -> Preset            a TOML dict over the preset ``base`` (its ``base`` key is
+                               resolved by ``presets.from_dict``); unknown keys, wrong kinds and ranges raise
     with_values(preset, {path: value}) -> Preset   paths as in check(), entries of vectors
                                included; validated (a sweep point without a TOML round trip)
     validate(preset) -> preset, to_dict(preset) -> plain dict (TOML and JSON)
@@ -241,19 +241,14 @@ def _replace(obj, kw: dict):
         dataclasses.replace(obj, **kw)
 
 
-def parse_preset(d: dict, base: Preset | None = None) -> Preset:
-    """A validated preset from a TOML dict; missing keys come from ``base`` (or ``d["base"]``,
-    a built-in name; default: the ``default`` preset)."""
-    from . import presets  # the built-in presets are built from the classes this module reads
-
+def parse_preset(d: dict, base: Preset) -> Preset:
+    """A validated preset from a TOML dict; missing keys come from ``base``. A ``base`` key of
+    ``d`` names the preset the caller resolved into ``base`` (``presets.from_dict`` does that:
+    built-in names and preset files), so only its kind is checked here."""
     check_table("preset", d)
     check_keys("preset", d, (*TOP, *SECTIONS))
     if "base" in d:
-        try:
-            base = presets.get(TOP["base"].check("base", d["base"]))
-        except ValueError as exc:
-            raise ValueError(f"base: {exc}") from None
-    base = base or presets.get("default")
+        TOP["base"].check("base", d["base"])
     kw = {key: TOP[key].check(key, d[key]) for key in ("name", "description") if key in d}
     for section, rules in SECTIONS.items():
         if section not in d:

@@ -100,8 +100,12 @@ class Preset:
         return dataclasses.replace(self, **kw)
 
     def validate(self) -> "Preset":
-        """This preset if every field passes the schema, else ValueError naming the field."""
-        from . import schema  # schema reads the classes of this module
+        """This preset if every field passes the schema, else ValueError naming the field.
+
+        Transitional: call ``schema.validate(preset)``. This method is the one import from
+        ``spec`` back up to ``schema`` (at call time only) and stays until ``tuning/study.py``
+        no longer calls it; ``tests/test_imports.py`` allows exactly this edge."""
+        from . import schema
 
         schema.validate(self)
         return self
