@@ -210,10 +210,15 @@ def test_straight_through_quantiser_and_gradient_of_a_quantised_run(default):
 @pytest.mark.parametrize("field,value", [
     ("encoder_counts_load", -1), ("encoder_counts_motor", 1.5), ("noise_load", -1e-3),
     ("noise_motor", float("nan")), ("speed", "kalman"), ("speed_tau", 0.0), ("observer_bw", -5.0),
-    ("delay", -1), ("delay", 0.5), ("seed", -3)])
+    ("delay", -1), ("delay", 0.5), ("seed", -3), ("delay", 10001), ("encoder_counts_load", 2 ** 31),
+    ("seed", 2 ** 32)])
 def test_bad_sensor_spec_names_the_field(field, value):
-    with pytest.raises(ValueError, match=f"sensor\\.{field}"):
+    """The sensor model and the preset schema refuse the same values with the same message."""
+    with pytest.raises(ValueError, match=f"^sensor\\.{field} must be ") as direct:
         sensor.from_spec(_spec(**{field: value}))
+    with pytest.raises(ValueError) as via_schema:
+        presets.from_dict({"sensor": {field: value}})
+    assert str(via_schema.value) == str(direct.value)
 
 
 def test_non_ideal_config_needs_sensor_params_and_a_valid_structure(default):

@@ -35,13 +35,13 @@ import dataclasses
 import re
 import typing
 
-from ..sim import controllers
+from ..sim import controllers, sensor
 from ..sim.params import GAIN_FORMS, ModelParams, PIDParams, PlantParams, SimConfig
 from .fields import (Field, check_keys, check_names, check_table, choice, flag, integer, matrix, number,
                      string, vector)
 from .spec import DSCSpec, ESNSpec, Preset, SensorSpec
 
-SPEED_ESTIMATES = ("exact", "difference", "filter", "observer")
+SPEED_ESTIMATES = sensor.SPEED_ESTIMATES
 MAX_STEPS = 1e7  # samples of one run (the recorded trajectory of a longer one would not fit in memory)
 
 RULES: dict = {
@@ -105,17 +105,7 @@ RULES: dict = {
         "rec_tau": number("> 0", "s", funnel=True),
         "aw": number("in [0, 1]", note="saturation compensation: 1 = on, 0 = off (the print)"),
     },
-    SensorSpec: {
-        "encoder_counts_load": integer("in [0, 2147483647]", "counts/rev", note="0 = exact"),
-        "encoder_counts_motor": integer("in [0, 2147483647]", "counts/rev", note="0 = exact"),
-        "noise_load": number(">= 0", "rad"),
-        "noise_motor": number(">= 0", "rad"),
-        "speed": choice(SPEED_ESTIMATES),
-        "speed_tau": number("> 0", "s"),
-        "observer_bw": number("> 0", "rad/s"),
-        "delay": integer("in [0, 10000]", "samples"),
-        "seed": integer("in [0, 4294967295]"),
-    },
+    SensorSpec: sensor.RULES,  # written once, beside the sensor model (sim/sensor.py)
 }
 # fields of ``Preset`` itself that a preset file writes inside a section
 EXTRA = {"sim": {"ramp": number(">= 0", "s", note="0 = raw references")}}

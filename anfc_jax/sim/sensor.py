@@ -30,7 +30,9 @@ from typing import Any, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-SPEED_KINDS = ("exact", "difference", "filter", "observer")
+from ..config.fields import choice, integer, number  # a leaf module: the one rule system, no project imports
+
+SPEED_ESTIMATES = ("exact", "difference", "filter", "observer")
 
 
 class SensorConfig(NamedTuple):
@@ -43,7 +45,7 @@ class SensorConfig(NamedTuple):
     quant_load: bool = False  # quantise the load angle (counts_load encoder)
     quant_motor: bool = False  # quantise the motor angle
     noise: bool = False  # add measurement noise to both angles
-    speed: str = "exact"  # one of SPEED_KINDS
+    speed: str = "exact"  # one of SPEED_ESTIMATES
     delay: int = 0  # samples between computing a torque and applying it
 
     @property
@@ -195,50 +197,38 @@ def run_seeds(seed, index):
 
 # ----------------------------------------------------------------------------- from a preset
 
-def _count(name, v):
-    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-        raise ValueError(f"sensor.{name} must be an integer >= 0 (counts per revolution, 0 = exact), got {v!r}")
-    return v
-
-
-def _nonneg(name, v, positive=False):
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and \
-        (v > 0 if positive else v >= 0)
-    if not ok:
-        raise ValueError(f"sensor.{name} must be a finite number {'>' if positive else '>='} 0, got {v!r}")
-    return float(v)
+# The rules of a preset's [sensor] table (``config.schema.RULES[SensorSpec]`` is this dict):
+# the one place their bounds are written.
+RULES = {
+    "encoder_counts_load": integer("in [0, 2147483647]", "counts/rev", note="0 = exact"),
+    "encoder_counts_motor": integer("in [0, 2147483647]", "counts/rev", note="0 = exact"),
+    "noise_load": number(">= 0", "rad"),
+    "noise_motor": number(">= 0", "rad"),
+    "speed": choice(SPEED_ESTIMATES),
+    "speed_tau": number("> 0", "s"),
+    "observer_bw": number("> 0", "rad/s"),
+    "delay": integer("in [0, 10000]", "samples"),
+    "seed": integer("in [0, 4294967295]"),
+}
 
 
 def from_spec(spec) -> tuple[SensorConfig, SensorParams]:
-    """``(SensorConfig, SensorParams)`` of a preset's sensor table (duck-typed: attributes
-    encoder_counts_load, encoder_counts_motor, noise_load, noise_motor, speed, speed_tau,
-    observer_bw, delay, seed). Raises ValueError naming the bad field."""
-    cl = _count("encoder_counts_load", spec.encoder_counts_load)
-    cm = _count("encoder_counts_motor", spec.encoder_counts_motor)
-    nl, nm = _nonneg("noise_load", spec.noise_load), _nonneg("noise_motor", spec.noise_motor)
-    if spec.speed not in SPEED_KINDS:
-        raise ValueError(f"sensor.speed must be one of {SPEED_KINDS}, got {spec.speed!r}")
-    tau = _nonneg("speed_tau", spec.speed_tau, positive=True)
-    bw = _nonneg("observer_bw", spec.observer_bw, positive=True)
-    seed = spec.seed
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 32:
-        raise ValueError(f"sensor.seed must be an integer in [0, 2**32), got {seed!r}")
-    delay = spec.delay
-    if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
-        raise ValueError(f"sensor.delay must be an integer >= 0 (samples), got {delay!r}")
-    cfg = SensorConfig(quant_load=cl > 0, quant_motor=cm > 0, noise=(nl > 0 or nm > 0), speed=spec.speed,
-                       delay=delay)
-    return cfg, SensorParams(float(cl), float(cm), nl, nm, tau, bw, seed)
+    """``(SensorConfig, SensorParams)`` of a preset's sensor table (duck-typed: the attributes
+    named in ``RULES``). Raises ValueError naming the bad field (``RULES``' messages)."""
+    v = {name: f.check(f"sensor.{name}", getattr(spec, name)) for name, f in RULES.items()}
+    nl, nm = v["noise_load"], v["noise_motor"]
+    cfg = SensorConfig(quant_load=v["encoder_counts_load"] > 0, quant_motor=v["encoder_counts_motor"] > 0,
+                       noise=(nl > 0 or nm > 0), speed=v["speed"], delay=v["delay"])
+    return cfg, SensorParams(float(v["encoder_counts_load"]), float(v["encoder_counts_motor"]), nl, nm,
+                             v["speed_tau"], v["observer_bw"], v["seed"])
 
 
 def check(cfg: SensorConfig, p: Optional[SensorParams]) -> None:
     """ValueError if the config is malformed, or needs sensor parameters and none were given."""
     if not isinstance(cfg, SensorConfig):
         raise ValueError(f"sim.sensor must be a SensorConfig, got {cfg!r}")
-    if cfg.speed not in SPEED_KINDS:
-        raise ValueError(f"sensor.speed must be one of {SPEED_KINDS}, got {cfg.speed!r}")
-    if isinstance(cfg.delay, bool) or not isinstance(cfg.delay, int) or cfg.delay < 0:
-        raise ValueError(f"sensor.delay must be an integer >= 0 (samples), got {cfg.delay!r}")
+    RULES["speed"].check("sensor.speed", cfg.speed)
+    RULES["delay"].check("sensor.delay", cfg.delay)
     if p is None and not cfg.ideal:
         raise ValueError(f"sensor parameters are required: cfg.sensor = {cfg} is not ideal "
                          "(pass sensor=SensorParams(...), e.g. from sensor.from_spec)")
