@@ -20,6 +20,7 @@ from ..config import presets
 from . import batch, families, feasibility, plant_draws, stats
 from ..sim import controllers
 from ..config import schema
+from ..config.fields import integer, number
 
 CONTROLLERS = controllers.names()
 
@@ -27,6 +28,8 @@ PLANT_COLUMNS = ("J_m", "J_l", "b_m", "b_l", "k", "alpha", "deadzone", "dl_step"
 # u_req: peak torque the rigid-body model needs for the reference on the run's truth plant (N·m)
 META_COLUMNS = ("case", "family", "plant_kind", *PLANT_COLUMNS, "u_req", "u_req_over_umax")
 SUMMARY_KEYS = stats.SUMMARY_KEYS
+# the options of CompareConfig that are not preset fields (config/fields.py rules)
+OPTIONS = {"--n": integer("> 0"), "--seed": integer(">= 0"), "--ramp": number(">= 0", "s", note="0 = raw references")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,18 +71,14 @@ class Resolved:
 
 def resolve(c: CompareConfig) -> Resolved:
     """Validate everything and load the presets (ValueError with a message on bad input)."""
-    if isinstance(c.n, bool) or not isinstance(c.n, int) or c.n <= 0:
-        raise ValueError(f"--n must be an integer > 0, got {c.n!r}")
+    OPTIONS["--n"].check("--n", c.n)
     families.check_families(c.families)
     plant_draws.check_kinds(c.plants)
     plant_draws.check_variation(c.variation_pct)
-    if isinstance(c.seed, bool) or not isinstance(c.seed, int) or c.seed < 0:
-        raise ValueError(f"--seed must be an integer >= 0, got {c.seed!r}")
+    OPTIONS["--seed"].check("--seed", c.seed)
     loaded, sims, horizon = load_presets(c.presets, "--preset-{ctl}", c.horizon, c.transient,
                                          "sim (--horizon/--transient)")
-    ramp = float(loaded["anfc"].ramp if c.ramp is None else c.ramp)
-    if not (np.isfinite(ramp) and ramp >= 0):
-        raise ValueError(f"--ramp must be >= 0 (0 = raw references), got {ramp!r}")
+    ramp = float(loaded["anfc"].ramp) if c.ramp is None else OPTIONS["--ramp"].check("--ramp", c.ramp)
     return Resolved(c, loaded, sims, horizon, ramp)
 
 
