@@ -15,8 +15,8 @@ import numpy as np
 from .. import __version__
 from ..config import presets
 from . import batch, compare, families, plant_draws, stats
-from .sweep_config import (AFFECTS, CONTROLLERS, SECTIONS, TOP_KEYS, Param, Sweep, apply, apply_one,  # noqa: F401
-                           from_dict, load, parse_name, points)
+from .sweep_config import (AFFECTS, CONTROLLERS, SWEEPABLE, TOP_KEYS, Param, Sweep, apply, from_dict,  # noqa: F401
+                           load, parse_name, points, values_for)
 
 
 # ------------------------------------------------------------------------------ resolve / study

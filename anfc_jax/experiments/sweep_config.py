@@ -22,8 +22,10 @@ Format (every key optional except ``[params]``)::
 Names: ``plant.F`` (truth plant, all controllers), ``model.F`` (nominal model of ANFC/ANC),
 ``pid.F``, ``anfc.F`` / ``anc.F`` (``k``, ``lam``, ``m``, ``gamma``, ``sigma``; ANFC also
 ``phi0``, ``phiinf``, ``a``, ``rec_eps``, ``rec_tau``), ``esn.F`` (``rho``, ``input_gain``,
-``C``, ``leak``, ``input_scale``; ANFC and ANC). Vectors take an index (``anfc.k[3]``,
-``anfc.lam[1][2]``) or, without one, set every entry. When ``plant.alpha`` is swept and
+``C``, ``leak``, ``input_scale``; ANFC and ANC): the schema's paths (``schema.parse_path``)
+of the real-valued fields in ``SWEEPABLE``. Vectors take an index (``anfc.k[3]``,
+``anfc.lam[1][2]``) or, without one, set every entry (``anfc.lam[1]``: every entry of row 1).
+A point is applied with ``schema.with_values``, so its values get the preset file's checks. When ``plant.alpha`` is swept and
 ``plant.r`` is not, r is rescaled with α (r·α, the backlash shape, is kept). Violations are
 counted against the base ANFC preset's funnel F1 at every point, so points stay comparable.
 Random mode draws ranges uniformly (log-uniformly for ``scale = "log"``) and value lists by
@@ -34,16 +36,15 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import re
 import tomllib
 from typing import Optional
 
 import numpy as np
 
 from .. import io
-from ..config.presets import DSCSpec
+from ..config import schema
+from ..config.fields import choice, integer, number
 from ..sim import controllers
-from ..sim.params import ModelParams, PIDParams, PlantParams
 from . import families, plant_draws, stats
 from .names import check_controllers
 
@@ -51,18 +52,6 @@ CONTROLLERS = controllers.names()
 
 TOP_KEYS = ("mode", "samples", "seed", "controllers", "n_refs", "families", "plants", "plant_variation",
             "horizon", "transient", "preset", *(f"preset_{c}" for c in CONTROLLERS), "metric", "params")
-_FUNNEL = ("phi0", "phiinf", "a", "rec_eps", "rec_tau")
-_DSC_FIELDS = tuple(f.name for f in dataclasses.fields(DSCSpec))
-_DSC_SECTIONS = tuple(controllers.get(c).section for c in CONTROLLERS if controllers.get(c).dsc)
-SECTIONS = {
-    "plant": PlantParams._fields,
-    "model": ModelParams._fields,
-    "pid": PIDParams._fields,
-    # a DSC design without funnels of its own (ANC) takes none of the funnel fields
-    **{controllers.get(c).section: tuple(f for f in _DSC_FIELDS if controllers.get(c).own_funnel or f not in _FUNNEL)
-       for c in CONTROLLERS if controllers.get(c).dsc},
-    "esn": ("rho", "input_gain", "C", "leak", "input_scale"),
-}
 
 
 def _readers(section: str) -> tuple:
@@ -75,8 +64,16 @@ def _readers(section: str) -> tuple:
     return tuple(e.name for e in entries if e.section == section)
 
 
-AFFECTS = {s: _readers(s) for s in SECTIONS}
-_NAME = re.compile(r"^([a-z]+)\.([A-Za-z_0-9]+)((?:\[\d+\])*)$")
+# What a sweep may set: the real-valued fields (numbers, vectors, matrices) of the schema's
+# tables that some controller reads; [sim] and [sensor] are shared by every controller of a
+# run (the ANFC preset's), and integer, flag and choice fields are structure, not a point.
+_SWEPT_SECTIONS = ["plant", "model", "pid",
+                   *(controllers.get(c).section for c in CONTROLLERS if controllers.get(c).dsc), "esn"]
+SWEEPABLE = {s: tuple(n for n, f in schema.SECTIONS[s].items() if f.kind in ("number", "vector", "matrix"))
+             for s in dict.fromkeys(_SWEPT_SECTIONS)}
+AFFECTS = {s: _readers(s) for s in SWEEPABLE}
+OPTIONS = {"mode": choice(("grid", "random")), "samples": integer(">= 1"), "seed": integer(">= 0"),
+           "n_refs": integer(">= 1"), "value": number(), "num": integer(">= 2"), "scale": choice(("lin", "log"))}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,33 +124,26 @@ def _err(msg: str):
     raise ValueError(f"sweep config: {msg}")
 
 
-def _number(where, v) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        _err(f"{where} must be a finite number, got {v!r}")
-    return float(v)
-
-
-def _int(where, v, lo) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        _err(f"{where} must be an integer >= {lo}, got {v!r}")
-    return v
+def _check(option: str, where: str, v):
+    """``v`` checked by the rule ``OPTIONS[option]`` (config/fields.py), named ``where``."""
+    try:
+        return OPTIONS[option].check(where, v)
+    except ValueError as exc:
+        _err(str(exc))
 
 
 def parse_name(name: str) -> tuple:
-    m = _NAME.match(name)
-    allowed = "; ".join(f"{s}.{{{','.join(f)}}}" for s, f in SECTIONS.items())
-    if not m or m.group(1) not in SECTIONS or m.group(2) not in SECTIONS[m.group(1)]:
+    """(section, field, index) of a swept parameter: the schema's path (``schema.parse_path``)
+    of a field in ``SWEEPABLE``."""
+    head = name.split("[", 1)[0] if isinstance(name, str) else ""
+    section, _, field = head.partition(".")
+    if field not in SWEEPABLE.get(section, ()):
+        allowed = "; ".join(f"{s}.{{{','.join(f)}}}" for s, f in SWEEPABLE.items())
         _err(f"unknown parameter name {name!r}; allowed: {allowed} (vectors may take [i])")
-    section, field = m.group(1), m.group(2)
-    index = tuple(int(i) for i in re.findall(r"\[(\d+)\]", m.group(3)))
-    vector = section in _DSC_SECTIONS and field not in ("rec_eps", "rec_tau") or field == "input_scale"
-    size = {"gamma": 2, "sigma": 2}.get(field, 4)
-    max_dims = 2 if field == "lam" else 1
-    if index and not vector:
-        _err(f"{name!r}: {section}.{field} is a scalar and takes no index")
-    if len(index) > max_dims or any(i >= size for i in index):
-        _err(f"{name!r}: index out of range for {section}.{field} (size {size}{'×4' if field == 'lam' else ''})")
-    return section, field, index
+    try:
+        return schema.parse_path(name)
+    except ValueError as exc:
+        _err(str(exc))
 
 
 def _param(name: str, spec, mode: str) -> Param:
@@ -162,7 +152,7 @@ def _param(name: str, spec, mode: str) -> Param:
     if isinstance(spec, list):
         if not spec:
             _err(f"params.{name!r}: the list of values is empty")
-        vals = tuple(_number(f"params.{name!r}[{i}]", v) for i, v in enumerate(spec))
+        vals = tuple(_check("value", f"params.{name!r}[{i}]", v) for i, v in enumerate(spec))
         if len(set(vals)) != len(vals):
             _err(f"params.{name!r}: repeated values {list(vals)}")
         return Param(values=vals, **base)
@@ -177,19 +167,17 @@ def _param(name: str, spec, mode: str) -> Param:
         return _param(name, spec["values"], mode)
     if "min" not in spec or "max" not in spec:
         _err(f"params.{name!r}: a range needs min and max")
-    lo, hi = _number(f"params.{name!r}.min", spec["min"]), _number(f"params.{name!r}.max", spec["max"])
+    lo, hi = _check("value", f"params.{name!r}.min", spec["min"]), _check("value", f"params.{name!r}.max", spec["max"])
     if not lo < hi:
         _err(f"params.{name!r}: min must be < max, got min={lo!r}, max={hi!r}")
-    scale = spec.get("scale", "lin")
-    if scale not in ("lin", "log"):
-        _err(f"params.{name!r}.scale must be 'lin' or 'log', got {scale!r}")
+    scale = _check("scale", f"params.{name!r}.scale", spec.get("scale", "lin"))
     if scale == "log" and lo <= 0:
         _err(f"params.{name!r}: a log range needs min > 0, got {lo!r}")
     num = spec.get("num")
     if mode == "grid":
         if num is None:
             _err(f"params.{name!r}: a grid range needs num (number of points)")
-        num = _int(f"params.{name!r}.num", num, 2)
+        num = _check("num", f"params.{name!r}.num", num)
     elif num is not None:
         _err(f"params.{name!r}: num is for grid mode; random mode uses the top-level samples")
     return Param(lo=lo, hi=hi, num=num, scale=scale, **base)
@@ -201,9 +189,7 @@ def from_dict(d: dict) -> Sweep:
     unknown = sorted(set(d) - set(TOP_KEYS))
     if unknown:
         _err(f"unknown key {unknown[0]!r}; allowed keys: {list(TOP_KEYS)}")
-    mode = d.get("mode", "grid")
-    if mode not in ("grid", "random"):
-        _err(f"mode must be 'grid' or 'random', got {mode!r}")
+    mode = _check("mode", "mode", d.get("mode", "grid"))
     ps = d.get("params")
     if not isinstance(ps, dict) or not ps:
         _err("[params] must be a table with at least one parameter")
@@ -212,7 +198,7 @@ def from_dict(d: dict) -> Sweep:
     if mode == "random":
         if "samples" not in d:
             _err("random mode needs samples (number of points)")
-        samples = _int("samples", d["samples"], 1)
+        samples = _check("samples", "samples", d["samples"])
     elif "samples" in d:
         _err("samples is for random mode; a grid is the product of the parameter values")
     kw = {}
@@ -227,16 +213,15 @@ def from_dict(d: dict) -> Sweep:
         families.check_families(kw.get("families", families.FAMILIES))
         plant_draws.check_kinds(kw.get("plants", ("nominal",)))
         if "plant_variation" in d:
-            kw["plant_variation"] = plant_draws.check_variation(_number("plant_variation", d["plant_variation"]))
+            kw["plant_variation"] = plant_draws.check_variation(_check("value", "plant_variation", d["plant_variation"]))
     except ValueError as exc:
         _err(str(exc))
-    if "seed" in d:
-        kw["seed"] = _int("seed", d["seed"], 0)
-    if "n_refs" in d:
-        kw["n_refs"] = _int("n_refs", d["n_refs"], 1)
+    for key in ("seed", "n_refs"):
+        if key in d:
+            kw[key] = _check(key, key, d[key])
     for key in ("horizon", "transient"):
         if key in d:
-            kw[key] = _number(key, d[key])
+            kw[key] = _check("value", key, d[key])
     pre = ["default"] * 3
     if "preset" in d:
         pre = [str(d["preset"])] * 3
@@ -273,48 +258,32 @@ def points(sw: Sweep) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ applying a point
 
-def _set(cur, index, value):
-    """cur (number, tuple or tuple of tuples) with entry ``index`` (or everything) set."""
-    if not index:
-        if isinstance(cur, tuple):
-            return tuple(_set(c, (), value) for c in cur)
-        return float(value)
-    lst = list(cur)
-    lst[index[0]] = _set(lst[index[0]], index[1:], value)
-    return tuple(lst)
+def _value(par: Param, v):
+    """The point's value for ``par`` as the schema takes it at ``par.name``: a number sets
+    every entry below the index (``anfc.lam[1]`` = one row, ``anfc.k`` = every stage)."""
+    shape = schema.field(par.section, par.field).shape()[len(par.index):]
+    return np.full(shape, float(v)).tolist() if shape else float(v)
 
 
-def _section(p, section: str):
-    return getattr(p, section)  # the preset's tables carry the section names
-
-
-def _replaced(obj, changes: dict):
-    """A NamedTuple (``_replace``) or frozen dataclass (``dataclasses.replace``) with fields changed."""
-    return obj._replace(**changes) if hasattr(obj, "_replace") else dataclasses.replace(obj, **changes)
-
-
-def apply_one(p, sw: Sweep, values, ctl: str):
-    """The preset ``p`` of controller ``ctl`` at one point (not yet validated)."""
-    changes = {}
-    for par, v in zip(sw.params, values):
-        if ctl not in AFFECTS[par.section]:
-            continue
-        sec = changes.setdefault(par.section, {})
-        cur = sec.get(par.field, getattr(_section(p, par.section), par.field))
-        sec[par.field] = _set(cur, par.index, v)
-    plant = changes.get("plant", {})
-    if "alpha" in plant and "r" not in plant and p.plant.alpha > 0 and plant["alpha"] > 0:
-        plant["r"] = p.plant.r * p.plant.alpha / plant["alpha"]  # keep r·α, the backlash shape (α = 0: no gap, r unused)
-    return p.replace(**{s: _replaced(_section(p, s), c) for s, c in changes.items()})
+def values_for(p, sw: Sweep, values, ctl: str) -> dict:
+    """{schema path: value} of one point for controller ``ctl``'s preset ``p``: the swept
+    parameters it reads, and plant.r rescaled with a swept plant.alpha (r·α, the backlash
+    shape, is kept; α = 0: no gap, r unused) unless r is swept too."""
+    out = {par.name: _value(par, v) for par, v in zip(sw.params, values) if ctl in AFFECTS[par.section]}
+    alpha = out.get("plant.alpha")
+    if alpha is not None and not any(par.section == "plant" and par.field == "r" for par in sw.params) \
+            and p.plant.alpha > 0 and alpha > 0:
+        out["plant.r"] = p.plant.r * p.plant.alpha / alpha
+    return out
 
 
 def apply(base: dict, sw: Sweep, values) -> dict:
-    """{controller: Preset} of one point, validated (ValueError names the point)."""
-    # Preset.validate checks every section through the one schema (config/schema.py)
+    """{controller: Preset} of one point, validated by the schema (``schema.with_values``;
+    ValueError names the point)."""
     out = {}
     for ctl, p in base.items():
         try:
-            out[ctl] = apply_one(p, sw, values, ctl).validate()
+            out[ctl] = schema.with_values(p, values_for(p, sw, values, ctl))
         except ValueError as exc:
             what = ", ".join(f"{par.name}={v:g}" for par, v in zip(sw.params, values))
             raise ValueError(f"sweep point ({what}) for {ctl}: {exc}") from None
