@@ -12,7 +12,7 @@ import os
 import sys
 import time
 
-from .. import distributed, io
+from .. import distributed, files
 from ..experiments import families, plant_draws
 from .common import Parser
 
@@ -107,7 +107,7 @@ def _run_and_write(args, study, chunk: int, write) -> int:
     if not distributed.is_writer():  # other processes compute their shards and write nothing
         batch.run_study(study, args.out, chunk, progress=False, log=_log)
         return 0
-    with io.OutLock(args.out, f"anfc {args.command}"):  # one writer per folder
+    with files.OutLock(args.out, f"anfc {args.command}"):  # one writer per folder
         rows = batch.run_study(study, args.out, chunk, progress=not args.no_progress, log=_log)
         t_runs = time.time() - t0
         table = write(rows)
@@ -119,7 +119,7 @@ def _run_and_write(args, study, chunk: int, write) -> int:
 
 def _write_timing(out: str, t_runs: float, t_total: float, chunk: int) -> None:
     import jax
-    io.write_json(os.path.join(out, "timing.json"), {
+    files.write_json(os.path.join(out, "timing.json"), {
         "wall_s_runs": round(t_runs, 3), "wall_s_total": round(t_total, 3), "chunk": chunk,
         "devices": len(jax.devices()), "platform": jax.devices()[0].platform,
         "cpu_count": os.cpu_count(), "note": "this invocation only (a resumed run times only the rest)"})

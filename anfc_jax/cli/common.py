@@ -5,6 +5,7 @@ import argparse
 import os
 import sys
 
+from .. import files
 
 
 class UsageError(ValueError):
@@ -38,7 +39,6 @@ def enable_x64(dtype: str) -> None:
 
 
 def prepare_out(path: str) -> str:
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise ValueError(f"--out {path!r} exists and is not a directory")
-    os.makedirs(path, exist_ok=True)
+    """The --out folder, created (``files.check_out`` refuses a path that is a file)."""
+    os.makedirs(files.check_out(path), exist_ok=True)
     return path

@@ -12,7 +12,7 @@ import tomllib
 
 import numpy as np
 
-from .. import io
+from .. import files
 from ..config import presets, run, schema
 from ..sim import controllers
 from ..sim.references import PAPER_CASES
@@ -117,10 +117,10 @@ def cmd_reproduce(args) -> int:
     for case in records:
         plots.plot_case(records[case], f"{CASE_TITLES[case]} — preset {preset.name}",
                         os.path.join(out, f"{case}.png"))
-    io.write_json(os.path.join(out, "metrics.json"), table)
+    files.write_json(os.path.join(out, "metrics.json"), table)
     md = metrics_markdown(table, preset)
-    io.write_text(os.path.join(out, "metrics.md"), md)
-    io.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
+    files.write_text(os.path.join(out, "metrics.md"), md)
+    files.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
     print(md)
     print(f"wrote {out}/metrics.json, metrics.md, case1.png, case2.png, preset.toml")
     return 0
@@ -131,7 +131,7 @@ def _load_config(args):
     if args.config is None:
         return _with_horizon(presets.load(args.preset), args.horizon), run.parse_run(
             {}, args.controller, args.case)
-    text = io.read_text(args.config, "--config")
+    text = files.read_text(args.config, "--config")
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -150,12 +150,12 @@ def cmd_simulate(args) -> int:
     out = cliutil.prepare_out(args.out)
     res = _run_one(preset, controller, ref, None if spec.x0 is None else np.asarray(spec.x0, float))
     r = res.record
-    io.write_npz(os.path.join(out, "trajectory.npz"), t=r.t, x=r.x, x_d=r.x_d, xd_dot=r.xd_dot, u=r.u,
+    files.write_npz(os.path.join(out, "trajectory.npz"), t=r.t, x=r.x, x_d=r.x_d, xd_dot=r.xd_dot, u=r.u,
                  u_cmd=r.u_cmd, e=r.e, F=r.F, viol=r.viol, wnorm=r.wnorm, diverged=r.diverged,
                  x_meas=r.measured)
     m = _summary(metrics.to_python(res.metrics), controller, preset.sim.transient)
-    io.write_json(os.path.join(out, "metrics.json"), m)
-    io.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
+    files.write_json(os.path.join(out, "metrics.json"), m)
+    files.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
     key = f"max_abs_e1_after_{preset.sim.transient:g}s"
     print(f"{controller}: max|e1| after {preset.sim.transient:g} s = {_fmt(m[key])} rad, "
           f"share |e1| >= F1 = {_fmt(m['violation_fraction'])}, peak |u| = {_fmt(m['peak_abs_u'])} N·m, "

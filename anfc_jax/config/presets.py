@@ -12,7 +12,7 @@ import tomllib
 
 import tomli_w
 
-from .. import io
+from .. import files
 from . import schema
 from .spec import DSCSpec, ESNSpec, Preset, SensorSpec
 from .builtins import BUILTIN
@@ -49,8 +49,8 @@ def _base(name: str, origin: str | None, chain: tuple) -> Preset:
     if not (name.endswith(".toml") or os.path.sep in name or os.path.exists(path)):
         raise ValueError(f"base: unknown preset {name!r}; choose one of {names()} or give a .toml path")
     if os.path.realpath(path) in chain:
-        files = [*chain[chain.index(os.path.realpath(path)):], os.path.realpath(path)]
-        raise ValueError(f"base: preset files include each other in a cycle: {' -> '.join(files)}")
+        cycle = [*chain[chain.index(os.path.realpath(path)):], os.path.realpath(path)]
+        raise ValueError(f"base: preset files include each other in a cycle: {' -> '.join(cycle)}")
     try:
         return from_toml_file(path, _chain=chain)
     except ValueError as exc:
@@ -85,7 +85,7 @@ def from_toml(text: str, source: str = "<string>", _chain: tuple = ()) -> Preset
 
 
 def from_toml_file(path: str, _chain: tuple = ()) -> Preset:
-    return from_toml(io.read_text(path, "preset file"), path, (*_chain, os.path.realpath(path)))
+    return from_toml(files.read_text(path, "preset file"), path, (*_chain, os.path.realpath(path)))
 
 
 # tomli-w writes every array one entry per line; arrays of numbers (and of such arrays) are put
@@ -115,7 +115,7 @@ def to_toml(p: Preset) -> str:
 
 def save(p: Preset, path: str) -> None:
     """Write atomically (temp file + rename)."""
-    io.write_text(path, to_toml(p))
+    files.write_text(path, to_toml(p))
 
 
 __all__ = ["DSCSpec", "ESNSpec", "Preset", "SensorSpec", "from_dict", "from_toml", "from_toml_file", "get",

@@ -238,17 +238,17 @@ def _worst_traces(r: Resolved, rows: Sequence[dict], worst_k: int) -> dict:
 
 def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3, figures: bool = True) -> dict:
     """summary.{json,csv,md}, breakdown.json and (unless ``figures`` is False) the figures."""
-    from .. import io
+    from .. import files
     from . import figures as compare_plots
 
     summary = stats.summarize_rows(rows, CONTROLLERS)
     by_family = stats.violation_rate_by(rows, CONTROLLERS, "family")
     by_plant = stats.violation_rate_by(rows, CONTROLLERS, "plant_kind")
-    io.write_json(os.path.join(out, "summary.json"), summary)
-    io.write_json(os.path.join(out, "breakdown.json"), {"family": by_family, "plant_kind": by_plant})
-    io.write_text(os.path.join(out, "summary.csv"), batch.rows_to_csv(
+    files.write_json(os.path.join(out, "summary.json"), summary)
+    files.write_json(os.path.join(out, "breakdown.json"), {"family": by_family, "plant_kind": by_plant})
+    files.write_text(os.path.join(out, "summary.csv"), batch.rows_to_csv(
         [{"controller": c, **s} for c, s in summary.items()], ("controller", *SUMMARY_KEYS)))
-    io.write_text(os.path.join(out, "summary.md"), summary_markdown(r, summary, by_family, by_plant, rows))
+    files.write_text(os.path.join(out, "summary.md"), summary_markdown(r, summary, by_family, by_plant, rows))
     if figures:
         compare_plots.cdf_figure(rows, CONTROLLERS, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
                                  os.path.join(out, "cdf_max_e1.png"), transient=r.sims["anfc"].transient)

@@ -5,7 +5,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .. import io
+from .. import files
 
 COLORS = {"anfc": "tab:blue", "anc": "tab:orange", "pid": "tab:green"}
 
@@ -63,7 +63,7 @@ def cdf_figure(rows: Sequence[dict], controllers: Sequence[str], phiinf1: float,
         ax.legend(fontsize=7, loc="upper left")
     axes[0, 0].set_ylabel(f"fraction of runs (n = {sum(1 for r in rows if r['controller'] == controllers[0])} each)")
     fig.tight_layout()
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
     return curves
 
@@ -88,7 +88,7 @@ def violation_figure(by_family: dict, by_plant: dict, path: str):
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -119,7 +119,7 @@ def worst_figure(traces: dict, path: str):
                 ax.set_ylabel("e1 (rad)", fontsize=7)
     axes[0, 0].legend(fontsize=6, loc="upper right")
     fig.tight_layout()
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -144,7 +144,7 @@ def heatmap_figure(xname: str, xs, yname: str, ys, values: dict, label: str, pat
         for (yi, xi), v in np.ndenumerate(values[ctl]):
             ax.text(xi, yi, f"{v:.2g}", ha="center", va="center", fontsize=6, color="w" if v < mid else "k")
     fig.colorbar(im, ax=axes[0].tolist(), label=label)
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -159,5 +159,5 @@ def line_figure(xname: str, xs, values: dict, label: str, path: str):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)

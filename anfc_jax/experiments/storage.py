@@ -15,7 +15,7 @@ from __future__ import annotations
 import csv
 import glob
 import hashlib
-import io as _io
+import io
 import json
 import math
 import os
@@ -24,7 +24,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .. import io
+from .. import files
 
 METRIC_COLUMNS = ("max_abs_e1", "max_abs_e1_after", "max_abs_e1_over_phiinf1", "rms_e1", "rms_e1_after",
                   "iae_e1", "violated", "violation_fraction", "vf_s1", "vf_s2", "vf_s3", "vf_s4",
@@ -60,7 +60,7 @@ def _fmt(v) -> str:
 
 
 def rows_to_csv(rows: Sequence[dict], columns: Sequence[str]) -> str:
-    buf = _io.StringIO()
+    buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(columns)
     for r in rows:
@@ -104,7 +104,7 @@ def remove_stale(out: str) -> None:
 
 def write_part(out: str, c: int, rows: Sequence[dict], columns: Sequence[str]) -> None:
     """Chunk c's rows, in one atomic step."""
-    io.write_text(part_path(out, c), rows_to_csv(rows, columns))
+    files.write_text(part_path(out, c), rows_to_csv(rows, columns))
 
 
 def merge(out: str, controllers: Sequence[str], columns: Sequence[str], n_chunks: int) -> list[dict]:
@@ -114,7 +114,7 @@ def merge(out: str, controllers: Sequence[str], columns: Sequence[str], n_chunks
         rows.extend(read_csv(part_path(out, c)))
     order = {c: i for i, c in enumerate(controllers)}
     rows.sort(key=lambda r: (order[r["controller"]], r["case"]))
-    io.write_text(os.path.join(out, "runs.csv"), rows_to_csv(rows, columns))
+    files.write_text(os.path.join(out, "runs.csv"), rows_to_csv(rows, columns))
     return rows
 
 
@@ -154,14 +154,13 @@ def prepare(out: str, kind: str, config: dict, chunk: Optional[int], n_cases: in
             chunk = multi_process_chunk(n_cases, n_devices())
         if jax.process_index() != 0:
             return int(chunk)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out {out!r} exists and is not a directory")
+    files.check_out(out)
     if os.path.exists(cfg_path):
         return _check_resume(out, cfg_path, kind, config, fp, code, chunk, resume)
     if chunk is None:
         chunk = auto_chunk(n_cases, n_devices())
     os.makedirs(os.path.join(out, "parts"), exist_ok=True)
-    io.write_json(cfg_path, {"kind": kind, "fingerprint": fp, "code": code, "chunk": int(chunk), "n_cases": n_cases,
+    files.write_json(cfg_path, {"kind": kind, "fingerprint": fp, "code": code, "chunk": int(chunk), "n_cases": n_cases,
                              "config": json.loads(json.dumps(config, default=_json_default))})
     return int(chunk)
 

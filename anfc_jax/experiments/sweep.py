@@ -131,19 +131,19 @@ def markdown_table(r: Resolved, summary: list, max_rows: int = 60) -> str:
 
 
 def write_outputs(r: Resolved, rows, out: str, figures: bool = True) -> list:
-    from .. import io
+    from .. import files
     from . import figures as compare_plots
 
     sw = r.sw
     summary = summarize(r, rows)
     names = [p.name for p in sw.params]
-    io.write_json(os.path.join(out, "summary.json"), {"params": names, "metric": sw.metric, "points": summary})
+    files.write_json(os.path.join(out, "summary.json"), {"params": names, "metric": sw.metric, "points": summary})
     flat = [{"point": e["point"], **e["values"], "controller": c, **e[c]} for e in summary for c in sw.controllers]
-    io.write_text(os.path.join(out, "summary.csv"),
+    files.write_text(os.path.join(out, "summary.csv"),
                   batch.rows_to_csv(flat, ("point", *names, "controller", *compare.SUMMARY_KEYS)))
     md = [f"# anfc sweep ({sw.mode}, {len(r.points)} points × {sw.n_refs} references, horizon {r.horizon:g} s, "
           f"{r.dtype})", "", markdown_table(r, summary), ""]
-    io.write_text(os.path.join(out, "summary.md"), "\n".join(md))
+    files.write_text(os.path.join(out, "summary.md"), "\n".join(md))
     if figures:
         label = sw.metric.replace("_", " ")
         vals = {c: np.array([np.nan if e[c][sw.metric] is None else e[c][sw.metric] for e in summary], float)

@@ -41,7 +41,7 @@ from typing import Optional
 
 import numpy as np
 
-from .. import io
+from .. import files
 from ..config import schema
 from ..config.fields import choice, integer, number
 from ..sim import controllers
@@ -240,7 +240,7 @@ def from_dict(d: dict) -> Sweep:
 
 
 def load(path: str) -> Sweep:
-    text = io.read_text(path, "sweep config")
+    text = files.read_text(path, "sweep config")
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

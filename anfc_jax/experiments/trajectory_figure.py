@@ -7,7 +7,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..io import save_figure  # noqa: E402
+from ..files import save_figure  # noqa: E402
 
 COLORS = {"anfc": "tab:red", "anc": "tab:blue", "pid": "tab:green"}
 LABELS = {"anfc": "ANFC", "anc": "ANC", "pid": "PID"}
