@@ -13,10 +13,12 @@ import sys
 import time
 
 from .. import distributed, files
+from ..config.fields import integer
 from ..experiments import families, plant_draws
 from .common import Parser
 
 PROG = "anfc"
+CHUNK = integer("> 0")  # --chunk (config/fields.py rule)
 
 
 def _csv_list(allowed, what):
@@ -81,8 +83,8 @@ def cmd_compare(args) -> int:
 
     if args.worst < 0:
         raise ValueError(f"--worst must be >= 0, got {args.worst}")
-    if args.chunk is not None and args.chunk <= 0:
-        raise ValueError(f"--chunk must be an integer > 0, got {args.chunk}")
+    if args.chunk is not None:
+        CHUNK.check("--chunk", args.chunk)
     distributed.settings(args)  # checks the process arguments before anything starts
     enable_x64(args.dtype)
     distributed.initialize(args)
@@ -94,21 +96,21 @@ def cmd_compare(args) -> int:
     chunk = batch.prepare(args.out, "compare", compare.config_dict(r), args.chunk, cfg.n, args.resume)
     _log(f"anfc compare: N={cfg.n}, 3 controllers, chunk {chunk}, horizon {r.horizon:g} s, "
          f"{args.dtype}, {distributed.describe()}")
-    return _run_and_write(args, compare.study(r), chunk, lambda rows: compare.markdown_table(
+    return _run_and_write(args, compare.job(r), chunk, lambda rows: compare.markdown_table(
         compare.write_outputs(r, rows, args.out, worst_k=args.worst, figures=not args.no_figures)))
 
 
-def _run_and_write(args, study, chunk: int, write) -> int:
-    """Run the missing chunks of a study, then (process 0 only) write the outputs, the timing
+def _run_and_write(args, job, chunk: int, write) -> int:
+    """Run the missing chunks of a batch job, then (process 0 only) write the outputs, the timing
     and print the summary table that ``write(rows)`` returns."""
     from ..experiments import batch
 
     t0 = time.time()
     if not distributed.is_writer():  # other processes compute their shards and write nothing
-        batch.run_study(study, args.out, chunk, progress=False, log=_log)
+        batch.run_job(job, args.out, chunk, progress=False, log=_log)
         return 0
     with files.OutLock(args.out, f"anfc {args.command}"):  # one writer per folder
-        rows = batch.run_study(study, args.out, chunk, progress=not args.no_progress, log=_log)
+        rows = batch.run_job(job, args.out, chunk, progress=not args.no_progress, log=_log)
         t_runs = time.time() - t0
         table = write(rows)
         _write_timing(args.out, t_runs, time.time() - t0, chunk)
@@ -129,8 +131,8 @@ def cmd_sweep(args) -> int:
     from ..experiments import batch, sweep
     from .common import enable_x64
 
-    if args.chunk is not None and args.chunk <= 0:
-        raise ValueError(f"--chunk must be an integer > 0, got {args.chunk}")
+    if args.chunk is not None:
+        CHUNK.check("--chunk", args.chunk)
     sw = sweep.load(args.config)  # validates names and ranges before x64 matters
     distributed.settings(args)
     enable_x64(args.dtype)
@@ -139,7 +141,7 @@ def cmd_sweep(args) -> int:
     chunk = batch.prepare(args.out, "sweep", sweep.config_dict(r), args.chunk, r.n_cases, args.resume)
     _log(f"anfc sweep: {len(r.points)} points × {sw.n_refs} references × {len(sw.controllers)} controllers, "
          f"chunk {chunk}, horizon {r.horizon:g} s, {args.dtype}, {distributed.describe()}")
-    return _run_and_write(args, sweep.study(r), chunk, lambda rows: sweep.markdown_table(
+    return _run_and_write(args, sweep.job(r), chunk, lambda rows: sweep.markdown_table(
         r, sweep.write_outputs(r, rows, args.out, figures=not args.no_figures)))
 
 

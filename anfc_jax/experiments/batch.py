@@ -1,7 +1,7 @@
-"""Chunked, sharded and resumable batch studies: the chunk loop over ``engine`` and ``storage``.
+"""Chunked, sharded and resumable batch jobs: the chunk loop over ``engine`` and ``storage``.
 
-A *study* (``engine.Study``) is a fixed list of cases (case i = one reference and one plant
-draw, or one sweep point and reference) run by one or more controllers. ``run_study``
+A *job* (``engine.Job``) is a fixed list of cases (case i = one reference and one plant
+draw, or one sweep point and reference) run by one or more controllers. ``run_job``
 evaluates it chunk by chunk (``engine.evaluate``: one jitted, sharded vmap per controller)
 and stores each finished chunk atomically (``storage.write_part``); a resumed run skips the
 chunks present. Case inputs are a pure function of (configuration, case index), so a resumed
@@ -19,41 +19,41 @@ import jax
 import numpy as np
 
 from . import storage
-from .engine import (DEFAULT_MAX_CHUNK, LANES, Study, auto_chunk, chunk_cache, evaluate, n_devices,  # noqa: F401
+from .engine import (DEFAULT_MAX_CHUNK, LANES, Job, auto_chunk, chunk_cache, evaluate, n_devices,  # noqa: F401
                      record_runs, run_sensors, stack, tile)
 from .storage import METRIC_COLUMNS, fingerprint, merge, metric_rows, prepare, read_csv, rows_to_csv  # noqa: F401
 
 
-def _done_runs(study: Study, chunk: int, n_chunks: int, todo: list) -> int:
+def _done_runs(job: Job, chunk: int, n_chunks: int, todo: list) -> int:
     skip = set(todo)
-    return sum(min(chunk, study.n_cases - c * chunk) for c in range(n_chunks) if c not in skip) * len(study.controllers)
+    return sum(min(chunk, job.n_cases - c * chunk) for c in range(n_chunks) if c not in skip) * len(job.controllers)
 
 
-def run_study(study: Study, out: str, chunk: int, progress: bool = True,
+def run_job(job: Job, out: str, chunk: int, progress: bool = True,
               log: Callable = print) -> list[dict]:
     """Evaluate every missing chunk, then merge all parts into ``out/runs.csv``; return the rows."""
     from tqdm import tqdm
 
-    columns = ("controller", *study.meta_columns, *METRIC_COLUMNS)
-    n_chunks = -(-study.n_cases // chunk)
+    columns = ("controller", *job.meta_columns, *METRIC_COLUMNS)
+    n_chunks = -(-job.n_cases // chunk)
     writer = jax.process_index() == 0
     if writer:
         storage.remove_stale(out)
     todo = storage.missing_chunks(out, n_chunks)
-    done_runs = _done_runs(study, chunk, n_chunks, todo)
+    done_runs = _done_runs(job, chunk, n_chunks, todo)
     if done_runs:
         log(f"resuming: {n_chunks - len(todo)} of {n_chunks} chunks already done")
-    phiinf1 = float(np.asarray(study.spec.phiinf)[0])
-    bar = tqdm(total=study.n_cases * len(study.controllers), initial=done_runs, unit="run",
+    phiinf1 = float(np.asarray(job.spec.phiinf)[0])
+    bar = tqdm(total=job.n_cases * len(job.controllers), initial=done_runs, unit="run",
                disable=not progress, file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
     for c in todo:
-        idx = np.arange(c * chunk, min((c + 1) * chunk, study.n_cases))
-        meta = study.meta(idx)
+        idx = np.arange(c * chunk, min((c + 1) * chunk, job.n_cases))
+        meta = job.meta(idx)
         rows = []
-        for ctl in study.controllers:
-            params, plant, ref = study.inputs(ctl, idx)
-            m = evaluate(ctl, study.cfgs[ctl], params, plant, ref, study.spec, pad_to=chunk,
-                         sensor=study.sensors(idx))
+        for ctl in job.controllers:
+            params, plant, ref = job.inputs(ctl, idx)
+            m = evaluate(ctl, job.cfgs[ctl], params, plant, ref, job.spec, pad_to=chunk,
+                         sensor=job.sensors(idx))
             rows.extend({"controller": ctl, **md, **mr} for md, mr in zip(meta, metric_rows(m, phiinf1)))
             bar.update(len(idx))
         if writer:
@@ -61,4 +61,8 @@ def run_study(study: Study, out: str, chunk: int, progress: bool = True,
     bar.close()
     if not writer:
         return []  # other processes of a multi-host run only compute their shards
-    return storage.merge(out, study.controllers, columns, n_chunks)
+    return storage.merge(out, job.controllers, columns, n_chunks)
+
+
+# the names before issue 18, kept for tuning/study_eval.py until it uses Job and run_job
+Study, run_study = Job, run_job

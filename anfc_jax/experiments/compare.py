@@ -129,14 +129,14 @@ def case_inputs(r: Resolved, idx):
     return refs, stacked, meta
 
 
-def study(r: Resolved) -> batch.Study:
+def job(r: Resolved) -> batch.Job:
     cached = batch.chunk_cache(lambda idx: case_inputs(r, idx))
 
     def inputs(ctl, idx):
         refs, plants, _ = cached(idx)
         return batch.tile(r.loaded[ctl].params(ctl), len(idx)), plants, refs
 
-    return batch.Study(n_cases=r.cfg.n, controllers=CONTROLLERS, cfgs=r.sims, spec=r.spec,
+    return batch.Job(n_cases=r.cfg.n, controllers=CONTROLLERS, cfgs=r.sims, spec=r.spec,
                        inputs=inputs, meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS,
                        sensor=r.sensor)
 

@@ -33,8 +33,9 @@ BYTES_PER_CASE = 256 * 1024  # generous estimate for a metrics-only vmapped roll
 
 
 @dataclasses.dataclass(frozen=True)
-class Study:
-    """What to run. ``inputs(controller, idx)`` gives stacked (params, plant, ref) for case
+class Job:
+    """A batch job: a fixed list of cases run by one or more controllers (the word "study"
+    is kept for ``anfc study``). ``inputs(controller, idx)`` gives stacked (params, plant, ref) for case
     indices ``idx``; ``meta(idx)`` gives one dict of descriptive columns per case."""
 
     n_cases: int
@@ -173,7 +174,7 @@ def stack(trees):
 
 def chunk_cache(make: Callable) -> Callable:
     """``make(idx)`` remembered for the last chunk only: a chunk's inputs are built once and
-    read by every controller (and by ``Study.meta``) before the next chunk starts."""
+    read by every controller (and by ``Job.meta``) before the next chunk starts."""
     memo = {}
 
     def cached(idx):

@@ -1,4 +1,4 @@
-"""Storage of a batch study: per-run rows, chunk parts, the configuration fingerprint, resume.
+"""Storage of a batch job: per-run rows, chunk parts, the configuration fingerprint, resume.
 
 ``DIR/config.json`` holds the resolved configuration and its SHA-256 fingerprint. Each
 finished chunk is written as ``DIR/parts/chunk_NNNNNN.csv`` in one atomic step (temporary

@@ -1,4 +1,4 @@
-"""``anfc sweep``: the study over a sweep's points and its outputs (tables, heat map).
+"""``anfc sweep``: the batch job over a sweep's points and its outputs (tables, heat map).
 
 The TOML format, the points and how a point is applied to the presets live in
 ``sweep_config`` (its names are re-exported here). Case i = (point i // n_refs, reference
@@ -19,7 +19,7 @@ from .sweep_config import (AFFECTS, CONTROLLERS, SWEEPABLE, TOP_KEYS, Param, Swe
                            load, parse_name, points, values_for)
 
 
-# ------------------------------------------------------------------------------ resolve / study
+# ------------------------------------------------------------------------------ resolve / job
 
 @dataclasses.dataclass(frozen=True)
 class Resolved:
@@ -86,7 +86,7 @@ def case_inputs(r: Resolved, idx):
     return refs, plant_draws.stack(plants), meta, pt
 
 
-def study(r: Resolved) -> batch.Study:
+def job(r: Resolved) -> batch.Job:
     sw = r.sw
     cached = batch.chunk_cache(lambda idx: case_inputs(r, idx))
 
@@ -94,7 +94,7 @@ def study(r: Resolved) -> batch.Study:
         refs, plants, _, pt = cached(idx)
         return batch.stack([r.point_presets[p_i][ctl].params(ctl) for p_i in pt]), plants, refs
 
-    return batch.Study(n_cases=r.n_cases, controllers=sw.controllers, cfgs=r.sims, spec=r.spec,
+    return batch.Job(n_cases=r.n_cases, controllers=sw.controllers, cfgs=r.sims, spec=r.spec,
                        inputs=inputs, meta=lambda idx: cached(idx)[2], meta_columns=_meta_columns(sw),
                        sensor=r.sensor, noise_index=lambda idx: np.asarray(idx) % sw.n_refs)
 
