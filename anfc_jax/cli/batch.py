@@ -97,7 +97,7 @@ def cmd_compare(args) -> int:
     _log(f"anfc compare: N={cfg.n}, 3 controllers, chunk {chunk}, horizon {r.horizon:g} s, "
          f"{args.dtype}, {distributed.describe()}")
     return _run_and_write(args, compare.job(r), chunk, lambda rows: compare.markdown_table(
-        compare.write_outputs(r, rows, args.out, worst_k=args.worst, figures=not args.no_figures)))
+        compare.write_outputs(r, rows, args.out, worst_k=args.worst, with_figures=not args.no_figures)))
 
 
 def _run_and_write(args, job, chunk: int, write) -> int:
@@ -142,7 +142,7 @@ def cmd_sweep(args) -> int:
     _log(f"anfc sweep: {len(r.points)} points × {sw.n_refs} references × {len(sw.controllers)} controllers, "
          f"chunk {chunk}, horizon {r.horizon:g} s, {args.dtype}, {distributed.describe()}")
     return _run_and_write(args, sweep.job(r), chunk, lambda rows: sweep.markdown_table(
-        r, sweep.write_outputs(r, rows, args.out, figures=not args.no_figures)))
+        r, sweep.write_outputs(r, rows, args.out, with_figures=not args.no_figures)))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,9 +17,8 @@ import numpy as np
 
 from .. import __version__
 from ..config import presets
-from . import batch, families, feasibility, plant_draws, stats
+from . import batch, families, feasibility, plant_draws, setup, stats
 from ..sim import controllers
-from ..config import schema
 from ..config.fields import integer, number
 
 CONTROLLERS = controllers.names()
@@ -64,9 +63,7 @@ class Resolved:
 
     @property
     def sensor(self):
-        """The ANFC preset's sensor numbers, used by every controller (None when ideal)."""
-        a = self.loaded["anfc"]
-        return None if a.sim.sensor.ideal else a.sensor_params()
+        return setup.shared_sensor(self.loaded["anfc"])
 
 
 def resolve(c: CompareConfig) -> Resolved:
@@ -76,30 +73,10 @@ def resolve(c: CompareConfig) -> Resolved:
     plant_draws.check_kinds(c.plants)
     plant_draws.check_variation(c.variation_pct)
     OPTIONS["--seed"].check("--seed", c.seed)
-    loaded, sims, horizon = load_presets(c.presets, "--preset-{ctl}", c.horizon, c.transient,
+    loaded, sims, horizon = setup.load_presets(c.presets, "--preset-{ctl}", c.horizon, c.transient,
                                          "sim (--horizon/--transient)")
     ramp = float(loaded["anfc"].ramp) if c.ramp is None else OPTIONS["--ramp"].check("--ramp", c.ramp)
     return Resolved(c, loaded, sims, horizon, ramp)
-
-
-def load_presets(sources, label: str, horizon, transient, where: str):
-    """(presets, SimConfigs, horizon) of the three controllers. All share the ANFC preset's
-    sample time, substeps, horizon and divergence rule; each keeps its own gain form and
-    recovery switch. label names a source in errors ("{ctl}" is replaced)."""
-    loaded = {}
-    for ctl, src in zip(CONTROLLERS, sources):
-        try:
-            loaded[ctl] = presets.load(src)
-        except ValueError as exc:
-            raise ValueError(f"{label.format(ctl=ctl)}: {exc}") from None
-    a = loaded["anfc"]
-    horizon = float(a.sim.horizon if horizon is None else horizon)
-    transient = min(a.sim.transient, horizon / 2) if transient is None else float(transient)
-    base = a.sim.replace(horizon=horizon, transient=transient, record=False)
-    schema.check_section("sim", base, where)
-    sims = {ctl: base.replace(gain_form=loaded[ctl].sim.gain_form, recovery=loaded[ctl].sim.recovery)
-            for ctl in CONTROLLERS}
-    return loaded, sims, horizon
 
 
 def config_dict(r: Resolved) -> dict:
@@ -152,16 +129,11 @@ TABLE = (("violation_rate_runs", "violation rate (runs)", ".3f"),
          ("saturated_share_mean", "mean saturated share", ".3f"), ("diverged", "diverged", "d"))
 
 
-def fmt(v, spec: str) -> str:
-    """A statistic for a table; None (no run to stand on) as –."""
-    return "–" if v is None else format(v, spec)
-
-
 def markdown_table(summary: dict) -> str:
     """One row per controller; percentiles and means over its non-diverged runs."""
     lines = ["| controller | " + " | ".join(t[1] for t in TABLE) + " |", "|" + "---|" * (len(TABLE) + 1)]
     for ctl, s in summary.items():
-        lines.append(f"| {ctl.upper()} | " + " | ".join(fmt(s[k], f) for k, _, f in TABLE) + " |")
+        lines.append(f"| {ctl.upper()} | " + " | ".join(stats.fmt(s[k], f) for k, _, f in TABLE) + " |")
     return "\n".join(lines)
 
 
@@ -169,7 +141,7 @@ def _rate_table(title: str, table: dict) -> str:
     groups = sorted({g for d in table.values() for g in d})
     lines = [f"| {title} | " + " | ".join(c.upper() for c in table) + " |", "|" + "---|" * (len(table) + 1)]
     for g in groups:
-        lines.append(f"| {g} | " + " | ".join(fmt(table[c].get(g), ".3f") for c in table) + " |")
+        lines.append(f"| {g} | " + " | ".join(stats.fmt(table[c].get(g), ".3f") for c in table) + " |")
     return "\n".join(lines)
 
 
@@ -236,10 +208,10 @@ def _worst_traces(r: Resolved, rows: Sequence[dict], worst_k: int) -> dict:
     return traces
 
 
-def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3, figures: bool = True) -> dict:
-    """summary.{json,csv,md}, breakdown.json and (unless ``figures`` is False) the figures."""
+def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3, with_figures: bool = True) -> dict:
+    """summary.{json,csv,md}, breakdown.json and (unless ``with_figures`` is False) the figures."""
     from .. import files
-    from . import figures as compare_plots
+    from . import figures
 
     summary = stats.summarize_rows(rows, CONTROLLERS)
     by_family = stats.violation_rate_by(rows, CONTROLLERS, "family")
@@ -249,9 +221,9 @@ def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3,
     files.write_text(os.path.join(out, "summary.csv"), batch.rows_to_csv(
         [{"controller": c, **s} for c, s in summary.items()], ("controller", *SUMMARY_KEYS)))
     files.write_text(os.path.join(out, "summary.md"), summary_markdown(r, summary, by_family, by_plant, rows))
-    if figures:
-        compare_plots.cdf_figure(rows, CONTROLLERS, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
+    if with_figures:
+        figures.cdf_figure(rows, CONTROLLERS, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
                                  os.path.join(out, "cdf_max_e1.png"), transient=r.sims["anfc"].transient)
-        compare_plots.violation_figure(by_family, by_plant, os.path.join(out, "violation_rate.png"))
-        compare_plots.worst_figure(_worst_traces(r, rows, worst_k), os.path.join(out, "worst_trajectories.png"))
+        figures.violation_figure(by_family, by_plant, os.path.join(out, "violation_rate.png"))
+        figures.worst_figure(_worst_traces(r, rows, worst_k), os.path.join(out, "worst_trajectories.png"))
     return summary

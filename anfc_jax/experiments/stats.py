@@ -54,6 +54,11 @@ def check_key(key: str, where: str) -> str:
     return key
 
 
+def fmt(v, spec: str) -> str:
+    """A statistic for a table; None (no run to stand on) as –."""
+    return "–" if v is None else format(v, spec)
+
+
 def _column(values) -> np.ndarray:
     """Floats with None (an empty CSV cell) as NaN."""
     return np.array([np.nan if v is None else float(v) for v in np.ravel(np.asarray(values, dtype=object))])

@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import __version__
 from ..config import presets
-from . import batch, compare, families, plant_draws, stats
+from . import batch, families, plant_draws, setup, stats
 from .sweep_config import (AFFECTS, CONTROLLERS, SWEEPABLE, TOP_KEYS, Param, Sweep, apply, from_dict,  # noqa: F401
                            load, parse_name, points, values_for)
 
@@ -38,9 +38,7 @@ class Resolved:
 
     @property
     def sensor(self):
-        """The base ANFC preset's sensor numbers, used by every controller (None when ideal)."""
-        a = self.base["anfc"]
-        return None if a.sim.sensor.ideal else a.sensor_params()
+        return setup.shared_sensor(self.base["anfc"])
 
     @property
     def spec(self):
@@ -48,7 +46,7 @@ class Resolved:
 
 
 def resolve(sw: Sweep, dtype: str = "float64") -> Resolved:
-    base, sims, horizon = compare.load_presets(sw.presets, "sweep config preset_{ctl}", sw.horizon,
+    base, sims, horizon = setup.load_presets(sw.presets, "sweep config preset_{ctl}", sw.horizon,
                                                sw.transient, "sweep config (horizon/transient)")
     pts = points(sw)
     pp = tuple(apply(base, sw, v) for v in pts)
@@ -123,16 +121,16 @@ def markdown_table(r: Resolved, summary: list, max_rows: int = 60) -> str:
     for e in summary[:max_rows]:
         cells = [str(e["point"])] + [f"{e['values'][n]:.4g}" for n in names]
         for c in r.sw.controllers:
-            cells += [compare.fmt(e[c]["violation_rate_runs"], ".3f"), compare.fmt(e[c]["max_abs_e1_p95"], ".4g")]
+            cells += [stats.fmt(e[c]["violation_rate_runs"], ".3f"), stats.fmt(e[c]["max_abs_e1_p95"], ".4g")]
         lines.append("| " + " | ".join(cells) + " |")
     if len(summary) > max_rows:
         lines.append(f"\n({len(summary) - max_rows} more points in summary.csv; heat-map metric: {m})")
     return "\n".join(lines)
 
 
-def write_outputs(r: Resolved, rows, out: str, figures: bool = True) -> list:
+def write_outputs(r: Resolved, rows, out: str, with_figures: bool = True) -> list:
     from .. import files
-    from . import figures as compare_plots
+    from . import figures
 
     sw = r.sw
     summary = summarize(r, rows)
@@ -140,11 +138,11 @@ def write_outputs(r: Resolved, rows, out: str, figures: bool = True) -> list:
     files.write_json(os.path.join(out, "summary.json"), {"params": names, "metric": sw.metric, "points": summary})
     flat = [{"point": e["point"], **e["values"], "controller": c, **e[c]} for e in summary for c in sw.controllers]
     files.write_text(os.path.join(out, "summary.csv"),
-                  batch.rows_to_csv(flat, ("point", *names, "controller", *compare.SUMMARY_KEYS)))
+                  batch.rows_to_csv(flat, ("point", *names, "controller", *stats.SUMMARY_KEYS)))
     md = [f"# anfc sweep ({sw.mode}, {len(r.points)} points × {sw.n_refs} references, horizon {r.horizon:g} s, "
           f"{r.dtype})", "", markdown_table(r, summary), ""]
     files.write_text(os.path.join(out, "summary.md"), "\n".join(md))
-    if figures:
+    if with_figures:
         label = sw.metric.replace("_", " ")
         vals = {c: np.array([np.nan if e[c][sw.metric] is None else e[c][sw.metric] for e in summary], float)
                 for c in sw.controllers}
@@ -152,11 +150,11 @@ def write_outputs(r: Resolved, rows, out: str, figures: bool = True) -> list:
             xs, ys = sw.params[0].grid(), sw.params[1].grid()
             # product order: the first parameter varies slowest -> rows = x, transpose for (y, x)
             grids = {c: v.reshape(len(xs), len(ys)).T for c, v in vals.items()}
-            compare_plots.heatmap_figure(names[0], xs, names[1], ys, grids, label, os.path.join(out, "heatmap.png"))
+            figures.heatmap_figure(names[0], xs, names[1], ys, grids, label, os.path.join(out, "heatmap.png"))
         elif len(sw.params) == 1:
             order = np.argsort(r.points[:, 0])
-            compare_plots.line_figure(names[0], r.points[order, 0], {c: v[order] for c, v in vals.items()},
+            figures.line_figure(names[0], r.points[order, 0], {c: v[order] for c, v in vals.items()},
                                       label, os.path.join(out, "sweep.png"))
-        compare_plots.cdf_figure(rows, sw.controllers, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
+        figures.cdf_figure(rows, sw.controllers, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
                                  os.path.join(out, "cdf_max_e1.png"), transient=r.sims["anfc"].transient)
     return summary
