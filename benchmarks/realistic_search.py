@@ -37,7 +37,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from anfc_jax.config import presets  # noqa: E402
-from anfc_jax.sim import references, sensor  # noqa: E402
+from anfc_jax.sim import references, sensor, trees  # noqa: E402
 from anfc_jax.sim.rollout import batch_rollout, rollout  # noqa: E402
 
 OMEGA = np.array([20.0, 60.0, 150.0, 400.0])
@@ -78,10 +78,6 @@ def draw(rng, n, spread, center=None):
     return om, ctd, est
 
 
-def stack(trees):
-    return jax.tree_util.tree_map(lambda *a: np.stack(a), *trees)
-
-
 def plant_variants(pl):
     """Plants a preset should also survive (robust mode): more backlash, heavier load, more friction."""
     return [pl, pl._replace(alpha=0.02, r=100.0), pl._replace(J_l=1.3 * pl.J_l),
@@ -109,7 +105,7 @@ def score(base, speed, om, ctd, est, horizon, est0, robust=False):
         cfg_s, sp = sensor.from_spec(s)
         sps.append(sp)
     cfg = base.sim.replace(horizon=horizon, record=False, sensor=cfg_s)
-    P, S = stack(params), stack(sps)
+    P, S = trees.stack(params), trees.stack(sps, keep_integers=True)  # noise seeds stay integers
     for case in CASES:
         ref = references.paper_case(case, base.ramp)
         ms = []

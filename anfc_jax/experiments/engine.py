@@ -26,6 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ..sim.params import FunnelParams, SimConfig
 from ..sim import sensor as sensor_mod
 from ..sim.rollout import narrow, rollout
+from ..sim.trees import stack, tile  # noqa: F401 (re-exported by batch)
 
 DEFAULT_MAX_CHUNK = 512
 LANES = 8  # per-device batch padded to a multiple of this (SIMD width of float64 on AVX-512)
@@ -159,17 +160,6 @@ def auto_chunk(n_cases: int, n_dev: int, max_chunk: int = DEFAULT_MAX_CHUNK) -> 
     by_mem = max(1, int(avail // 8 // BYTES_PER_CASE))
     c = min(n_cases, max_chunk, by_mem)
     return max(n_dev, (c // n_dev) * n_dev) if c >= n_dev else c
-
-
-def tile(tree, n: int):
-    """A pytree of one controller's parameters repeated along a new leading axis of size n."""
-    return jax.tree_util.tree_map(
-        lambda x: np.broadcast_to(np.asarray(x, dtype=float), (n,) + np.shape(x)).copy(), tree)
-
-
-def stack(trees):
-    """Pytrees of the same structure stacked along a new leading axis (float host arrays)."""
-    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x, float) for x in xs]), *trees)
 
 
 def chunk_cache(make: Callable) -> Callable:

@@ -13,9 +13,10 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple, Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+
+from . import trees
 
 N_SINES = 8
 N_MOVES = 8
@@ -174,4 +175,4 @@ def value(ref: RefParams, t):
 
 def stack(refs: Sequence[RefParams]) -> RefParams:
     """Stack references along a leading batch axis for vmap."""
-    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x, dtype=float) for x in xs]), *refs)
+    return trees.stack(refs)
