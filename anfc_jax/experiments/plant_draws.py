@@ -19,6 +19,7 @@ import numpy as np
 
 from .names import check_names
 from ..config import schema
+from ..sim import trees
 from ..sim.params import PlantParams
 
 PLANT_KINDS = ("nominal", "perturbed", "deadzone", "disturbance")
@@ -79,4 +80,4 @@ def generate(indices, kinds: Sequence[str], base: PlantParams, variation_pct: fl
 
 
 def stack(plants: Sequence[PlantParams]) -> PlantParams:
-    return PlantParams(*[np.array([float(getattr(p, f)) for p in plants]) for f in PlantParams._fields])
+    return trees.stack(plants)
