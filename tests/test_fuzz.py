@@ -7,15 +7,17 @@ import os
 import numpy as np
 import pytest
 import tomli_w
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, event, given, settings, strategies as st
 
 from anfc_jax import cli
-from anfc_jax.config import presets
+from anfc_jax.config import presets, run
 
 SHORT = {"horizon": 0.03, "transient": 0.01}  # s: the point is the validation and finiteness, not the dynamics
 BASE = presets.to_dict(presets.get("default"))
 SECTIONS = [s for s, v in BASE.items() if isinstance(v, dict)]
-COUNTS = {"mutations": 0, "exit0": 0, "exit2": 0, "valid": 0}
+# a bad value of a field that a cross-field rule reads may be reported as the rule's other field
+RELATED = {"plant.alpha": ("plant.r",), "sim.h": ("sim.horizon",), "sim.horizon": ("sim.transient",)}
+FUNNEL = "initial error e"  # a valid value that makes the start infeasible (sim.ramp = 0: raw reference)
 
 # hostile replacements of one value
 HOSTILE = st.one_of(
@@ -47,17 +49,16 @@ def _run(tmp_path, doc: dict, capsys):
     return rc, err, out, before
 
 
-def _check_outcome(rc, err, out, before, field):
-    assert rc in (0, 2), (rc, err)
+def _check_outcome(rc, err, out, before, starts):
+    """Exit 2 with one line that begins with one of ``starts`` (after "anfc: error: ") and nothing
+    written, or exit 0 with finite outputs; ``starts=None``: exit 0 is the only right outcome."""
+    assert rc in ((0,) if starts is None else (0, 2)), (rc, err)
+    event(f"exit {rc}")
     if rc == 2:
-        COUNTS["exit2"] += 1
-        assert len(err) == 1 and err[0].startswith("anfc: error:"), err
-        # the field's name, or a valid value that makes the start infeasible (e.g. sim.ramp = 0:
-        # the raw reference starts outside the funnel), which the message explains
-        assert field in err[0] or "is outside the funnel" in err[0], (field, err[0])
+        assert len(err) == 1 and err[0].startswith("anfc: error: "), err
+        assert err[0][len("anfc: error: "):].startswith(tuple(starts)), (starts, err[0])
         assert _snapshot(out) == before  # nothing written or removed
     else:
-        COUNTS["exit0"] += 1
         z = np.load(out / "trajectory.npz")
         for k in z.files:
             assert np.all(np.isfinite(np.asarray(z[k], dtype=float))), k
@@ -71,10 +72,12 @@ def _check_outcome(rc, err, out, before, field):
 @given(key=st.sampled_from(_keys()), value=HOSTILE)
 def test_mutated_preset_value(tmp_path, capsys, key, value):
     section, name = key
-    doc = {section: {name: value}}
-    COUNTS["mutations"] += 1
-    rc, err, out, before = _run(tmp_path, doc, capsys)
-    _check_outcome(rc, err, out, before, f"{section}.")
+    path = f"{section}.{name}"
+    rc, err, out, before = _run(tmp_path, {section: {name: value}}, capsys)
+    # the message names the field itself (an entry "anfc.k[1]" included), the other field of a
+    # cross-field rule, or a valid value whose start is infeasible (the funnel message)
+    _check_outcome(rc, err, out, before, [f"{p}{end}" for p in (path, *RELATED.get(path, ())) for end in " ["]
+                   + [FUNNEL])
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -83,10 +86,13 @@ def test_mutated_preset_value(tmp_path, capsys, key, value):
 def test_unknown_keys_and_tables(tmp_path, capsys, section, name, value):
     if section in BASE and name in BASE[section]:
         return
-    COUNTS["mutations"] += 1
     rc, err, out, before = _run(tmp_path, {section: {name: value}}, capsys)
     assert rc == 2
-    _check_outcome(rc, err, out, before, section if section == "nonsense" else name)
+    if section == "run" and name in run.run_fields():  # a known key of [run] with a hostile value
+        starts = [f"run.{name} ", f"run.{name}[", f"[run.{name}]"]
+    else:
+        starts = [f"unknown key {'preset' if section == 'nonsense' else section}.{section if section == 'nonsense' else name} "]
+    _check_outcome(rc, err, out, before, starts)
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -99,13 +105,28 @@ def test_random_valid_presets_run_finite(tmp_path, capsys, J_l, k, alpha, kscale
            "anc": {"k": [float(v) * kscale for v in BASE["anc"]["k"]]},
            "pid": {"kp": 100.0 * kscale},
            "run": {"controller": controller, "reference": {"kind": "sine", "amplitude": amp, "period": period}}}
-    COUNTS["valid"] += 1
     rc, err, out, before = _run(tmp_path, doc, capsys)
-    # a valid configuration may still be refused for an initial error outside the funnel (exit 2)
-    _check_outcome(rc, err, out, before, "e")
+    # every such configuration is valid and starts inside its funnels (ramped reference from rest:
+    # e(0) = 0), so the only right outcome is a run with finite outputs
+    _check_outcome(rc, err, out, before, None)
 
 
-def test_report_fuzz_counts():
-    """Runs last in this module: prints how many cases the fuzzers ran (for the closing note)."""
-    print(f"fuzz cases: {COUNTS}")
-    assert COUNTS["mutations"] + COUNTS["valid"] > 0
+def test_one_value_documents_are_refused_exactly_when_the_value_is_bad(tmp_path, capsys):
+    """Through the CLI (``anfc presets show FILE``, no simulation): for every field of a preset,
+    a document that sets it to NaN exits 2 with one line naming that field, and one that sets it
+    to its own value exits 0 and prints the same preset. (The fuzzers above report their
+    outcome counts with ``pytest --hypothesis-show-statistics``.)"""
+    default = presets.get("default")
+    for section, name in _keys():
+        for value, good in ((BASE[section][name], True), (float("nan"), False)):
+            f = tmp_path / "one.toml"
+            f.write_bytes(tomli_w.dumps({section: {name: value}}).encode())
+            rc = cli.main(["presets", "show", str(f)])
+            cap = capsys.readouterr()
+            if good:
+                assert rc == 0 and presets.from_toml(cap.out) == default, (section, name, cap.err)
+            else:
+                err = cap.err.strip().splitlines()
+                assert rc == 2 and len(err) == 1 and cap.out == "", (section, name, err)
+                assert err[0].startswith(f"anfc: error: {section}.{name} must be ") and err[0].endswith(
+                    "got nan"), err[0]
