@@ -66,10 +66,13 @@ def old_config(orig_params, cfg):
 
 
 def compare(commit: str = DEFAULT_COMMIT, horizon: float = 2.0, controllers=("anfc", "anc", "pid")) -> dict:
-    """{"one_sample": {name: worst relative difference}, "runs": [...]} (see the module docstring)."""
+    """{"one_sample": {name: worst relative difference}, "runs": [...]} (see the module docstring).
+    Float64: the caller enables x64 (``main`` does; the tests' conftest does)."""
     import jax
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
+    if not jax.config.jax_enable_x64:
+        raise ValueError("equivalence.compare runs in float64: call jax.config.update('jax_enable_x64', True) "
+                         "first (main() does)")
     sys.path.insert(0, extract_commit(commit))
     try:
         o_ro = importlib.import_module("anfc_orig.sim.rollout")
@@ -149,6 +152,8 @@ def main(argv=None):
     ap.add_argument("--horizon", type=float, default=2.0)
     ap.add_argument("--out", help="also write the figures to this JSON file")
     a = ap.parse_args(argv)
+    import jax
+    jax.config.update("jax_enable_x64", True)  # an entry point: the one place that sets the precision
     if not commit_available(a.commit):
         print(f"skipped: commit {a.commit} is not in the local git history (an sdist or a shallow clone); "
               f"`git fetch --unshallow` brings it", file=sys.stderr)

@@ -2,7 +2,7 @@
 and the throughput bound that follows.
 
 Two counts of one sample step (reference, controller, torque limit, plant RK4, divergence check,
-online metrics: the body of ``rollout._scan_rollout``'s scan), both of the vmapped rollout that
+online metrics: the body of the scan of ``rollout.rollout_fn``), both of the vmapped rollout that
 the benchmark times (default preset, plant structure narrowed, ideal sensor, the batch over the
 references):
 
@@ -25,7 +25,6 @@ ignores the loads and stores between the ≈ 90 fusions of a step and the loop's
 from __future__ import annotations
 
 import collections
-import functools
 import re
 
 TRANSCENDENTAL = frozenset({"exp", "exp2", "expm1", "log", "log1p", "log2", "tanh", "logistic", "sin", "cos", "tan",
@@ -244,9 +243,8 @@ def _loop(preset, controller, T, B, dtype):
     """(vmapped rollout function, its arguments): the benchmark's forward workload over T steps."""
     import jax
     from workers import _forward_args, _sim
-    from anfc_jax.sim import controllers
-    from anfc_jax.sim.rollout import _scan_rollout
-    f = functools.partial(_scan_rollout, controllers.get(controller), _sim(preset, T, controller))
+    from anfc_jax.sim.rollout import rollout_fn
+    f = rollout_fn(controller, _sim(preset, T, controller))
     return jax.vmap(f, in_axes=(None, None, 0, None, None)), _forward_args(preset, controller, B, dtype)
 
 

@@ -189,11 +189,19 @@ def _scan_rollout(controller, cfg: SimConfig, params, plant: PlantParams, ref,
     return Result(rec, metrics.acc_finish(acc, lc.div), lc.div, jnp.stack(lc.xs, axis=-1))
 
 
+def rollout_fn(controller: str, cfg: SimConfig):
+    """The rollout as a plain function ``f(params, plant, ref, spec, x0, sensor=None) -> Result``
+    of a controller name and a config, for callers that transform it themselves (``jax.vmap``,
+    ``jax.make_jaxpr``, ``.lower``); ``cfg`` is used as given (``narrow`` it first to get the
+    program ``rollout()`` runs)."""
+    return functools.partial(_scan_rollout, controllers.get(controller), cfg)
+
+
 @functools.lru_cache(maxsize=64)
 def make_rollout(controller: str, cfg: SimConfig):
     """Jitted ``f(params, plant, ref, spec, x0, sensor=None) -> Result`` for a controller name and
     config (``sensor``: the ``SensorParams`` that ``cfg.sensor`` needs when it is not ideal)."""
-    return jax.jit(functools.partial(_scan_rollout, controllers.get(controller), cfg))
+    return jax.jit(rollout_fn(controller, cfg))
 
 
 def trim_reference(ref):
@@ -282,8 +290,7 @@ def batch_rollout(controller: str, cfg: SimConfig, params, plant, ref, spec, x0=
 @functools.lru_cache(maxsize=64)
 def _make_batch(controller: str, cfg: SimConfig, axes: tuple):
     """Jitted vmap, cached: a new jax.jit per call would recompile on every call."""
-    f = functools.partial(_scan_rollout, controllers.get(controller), cfg)
-    return jax.jit(jax.vmap(f, in_axes=(*axes[:4], None, axes[4])))
+    return jax.jit(jax.vmap(rollout_fn(controller, cfg), in_axes=(*axes[:4], None, axes[4])))
 
 
 def check_initial_errors(params, ref, cfg: SimConfig, x0=None, where: str = "anfc") -> np.ndarray:
