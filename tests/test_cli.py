@@ -61,6 +61,9 @@ def test_presets_listing_and_show(capsys):
     d = tomllib.loads(capsys.readouterr().out)
     assert d["anfc"]["k"] == [2.0, 4.0, 8.0, 3.0] and d["sim"]["gain_form"] == "paper"
     assert d["anfc"]["lam"] == [1.5, 12.0, 15.0, 8.0] and d["sensor"]["speed"] == "exact"
+    assert cli.main(["presets", "show", "default"]) == 0  # the feed-forward as written: J_m + J_l = 0.01 + 0.2
+    text = capsys.readouterr().out
+    assert "\nka = 0.21\n" in text and "\nkv = 1.0\n" in text, text
 
 
 def test_simulate_run_table_chirp_and_command_line_override(tmp_path):

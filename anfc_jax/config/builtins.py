@@ -3,6 +3,7 @@ baselines: ANC = ANFC without the funnel, PID with rigid-body feed-forward)."""
 from __future__ import annotations
 
 import dataclasses
+from decimal import Decimal
 
 from ..sim.params import GAIN_FORMS, ModelParams, PIDParams, PlantParams, SimConfig
 from .spec import DSCSpec, ESNSpec, Preset, SensorSpec
@@ -40,7 +41,14 @@ def rigid_feedforward(pid: PIDParams, model: ModelParams) -> PIDParams:
     = u − friction, so this feed-forward makes the reference motion and leaves the PID only the
     friction, backlash and model error; the DSC laws get the same model (docs/derivation.md §4c).
     """
-    return pid._replace(kv=float(model.b_m + model.b_l), ka=float(model.J_m + model.J_l))
+    return pid._replace(kv=_as_written_sum(model.b_m, model.b_l), ka=_as_written_sum(model.J_m, model.J_l))
+
+
+def _as_written_sum(*xs) -> float:
+    """The sum of numbers as written (their shortest decimal forms), rounded once to a float:
+    0.01 + 0.2 gives 0.21, where float addition gives 0.21000000000000002 (which a preset file
+    would then show); within half an ulp of the float sum."""
+    return float(sum(Decimal(repr(float(x))) for x in xs))
 
 
 def _paper() -> Preset:
