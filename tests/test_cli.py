@@ -118,3 +118,17 @@ def test_console_script_exit_status(tmp_path):
     assert "unknown preset 'nosuch'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", "frobnicate"], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_plugins_are_imported_only_for_their_command_and_help_is_plain_text():
+    """A built-in command imports no plugin (``anfc study`` would import tuning and optax); the
+    top-level help still lists the plugins, and shows no RST markup."""
+    code = ("import sys; from anfc_jax import cli\n"
+            "try:\n    rc = cli.main(sys.argv[1:])\nexcept SystemExit as exc:\n    rc = exc.code\n"
+            "print('loaded', rc, 'tuning.study_cli' in sys.modules, 'optax' in sys.modules)")
+    runs = {args[0]: subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
+            for args in (["presets"], ["--help"])}
+    assert runs["presets"].stdout.strip().splitlines()[-1] == "loaded 0 False False", runs["presets"].stderr[-2000:]
+    out = runs["--help"].stdout
+    assert out.strip().splitlines()[-1] == "loaded 0 True True" and "study" in out, out
+    assert "The anfc command:" in out and "``" not in out, out

@@ -177,8 +177,10 @@ def cmd_presets(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = cliutil.Parser(prog="anfc", description=__doc__.splitlines()[0])
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``anfc`` parser. Plugins (``anfc.commands``) are imported only when needed: none for a
+    built-in ``command``, that one for a plugin's name, all of them otherwise (help, a typo)."""
+    ap = cliutil.Parser(prog="anfc", description=__doc__.splitlines()[0].replace("``", ""))
     sub = ap.add_subparsers(dest="command", required=True, parser_class=cliutil.Parser)
 
     def common(p, out_default):
@@ -207,7 +209,10 @@ def build_parser() -> argparse.ArgumentParser:
     from . import batch  # anfc compare / anfc sweep
 
     batch.register(sub)
-    for ep in _plugins():  # sub-commands of packages built on top (e.g. ``anfc study`` from tuning)
+    plugins = [] if command in sub.choices else _plugins()  # a built-in command imports no plugin
+    for ep in plugins:  # sub-commands of packages built on top (e.g. ``anfc study`` from tuning)
+        if command in {e.name for e in plugins} and ep.name != command:
+            continue  # not asked for: not imported (``anfc study`` imports optax)
         try:
             register = ep.load()
         except ModuleNotFoundError:  # an installed entry point whose package is not importable here
@@ -228,7 +233,9 @@ def _plugins():
 
 
 def _main(argv) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)  # the top level has no valued option
+    args = build_parser(command).parse_args(argv)
     return args.func(args)
 
 
