@@ -187,3 +187,22 @@ def test_sweep_bad_input_exit_2(sweep_run, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and needle in err[0], (args, err)
     assert open(os.path.join(out, "runs.csv")).read() == before
+
+
+def test_heat_map_panels_share_one_colour_scale_valid_for_the_metric(tmp_path):
+    """Equal values get equal colours in every controller's panel, and a scale with no spread
+    stays within the metric's values (a rate of 0 everywhere: 0 to 1, not -0.1 to 0.1)."""
+    from anfc_jax.experiments import figures, stats
+
+    zeros = {c: np.zeros((2, 3)) for c in ("anfc", "anc", "pid")}
+    painted = figures.heatmap_figure("a", [1, 2, 3], "b", [1, 2], zeros, "rate", str(tmp_path / "h.png"),
+                                     bounds=stats.BOUNDS["violation_rate_runs"])
+    for c in ("anc", "pid"):
+        np.testing.assert_array_equal(painted[c], painted["anfc"])
+    assert figures.color_limits(np.zeros(6), stats.BOUNDS["violation_rate_runs"]) == (0.0, 1.0)
+    assert figures.color_limits(np.zeros(4), stats.BOUNDS["diverged"]) == (0.0, 2.0)
+    assert figures.color_limits([0.003, 0.003, np.nan], stats.BOUNDS["max_abs_e1_p95"]) == pytest.approx((0.0027, 0.0033))
+    assert figures.color_limits([0.2, np.nan, 0.05, 0.1], stats.BOUNDS["violation_rate_runs"]) == (0.05, 0.2)
+    spread = {"anfc": np.array([[0.0, 0.5]]), "pid": np.array([[0.5, 1.0]])}
+    painted = figures.heatmap_figure("a", [1, 2], "b", [1], spread, "rate", str(tmp_path / "s.png"), bounds=(0, 1))
+    np.testing.assert_array_equal(painted["anfc"][0, 1], painted["pid"][0, 0])  # 0.5 in both panels

@@ -123,29 +123,51 @@ def worst_figure(traces: dict, path: str):
     plt.close(fig)
 
 
-def heatmap_figure(xname: str, xs, yname: str, ys, values: dict, label: str, path: str):
-    """One heat map per controller of ``values[ctl]`` (shape (len(ys), len(xs)))."""
+def color_limits(values, bounds=(-np.inf, np.inf)) -> tuple:
+    """(vmin, vmax) of one colour scale for all ``values``: their finite range. When every value
+    is the same: the whole of ``bounds`` (the values the statistic can take) if both are finite
+    (a rate of 0.000 everywhere: 0 to 1), else ±10 % around it (±1 around 0), moved up to stay
+    above a finite lower bound (0 diverged everywhere: 0 to 2)."""
+    lo_b, hi_b = (float(b) for b in bounds)
+    v = np.asarray(values, float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size and v.max() > v.min():
+        return float(v.min()), float(v.max())
+    if np.isfinite(lo_b) and np.isfinite(hi_b):
+        return lo_b, hi_b
+    x = float(v[0]) if v.size else max(lo_b, 0.0)
+    span = abs(x) / 10 if x else 1.0
+    lo = max(x - span, lo_b)
+    return lo, lo + 2 * span
+
+
+def heatmap_figure(xname: str, xs, yname: str, ys, values: dict, label: str, path: str,
+                   bounds=(-np.inf, np.inf)) -> dict:
+    """One heat map per controller of ``values[ctl]`` (shape (len(ys), len(xs))), all on one
+    colour scale (``color_limits``; ``bounds``: the values the metric can take). Returns the
+    colours painted, {ctl: RGBA array}."""
+    import matplotlib.colors
+
     plt = _plt()
     ctls = list(values)
     fig, axes = plt.subplots(1, len(ctls), figsize=(3.6 * len(ctls) + 0.8, 3.2), dpi=110, squeeze=False,
                              layout="constrained")
-    allv = np.concatenate([np.ravel(v) for v in values.values()])
-    finite = allv[np.isfinite(allv)]
-    vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
-    im = None
+    norm = matplotlib.colors.Normalize(*color_limits(np.concatenate([np.ravel(v) for v in values.values()]), bounds))
+    images = {}
     for ax, ctl in zip(axes[0], ctls):
-        im = ax.imshow(values[ctl], origin="lower", aspect="auto", vmin=vmin, vmax=vmax, cmap="viridis")
+        images[ctl] = ax.imshow(values[ctl], origin="lower", aspect="auto", norm=norm, cmap="viridis")
         ax.set_xticks(range(len(xs)), [f"{v:.3g}" for v in xs], fontsize=7, rotation=45)
         ax.set_yticks(range(len(ys)), [f"{v:.3g}" for v in ys], fontsize=7)
         ax.set_xlabel(xname, fontsize=8)
         ax.set_ylabel(yname, fontsize=8)
         ax.set_title(ctl.upper(), fontsize=9)
-        mid = 0.5 * (vmin + vmax)
         for (yi, xi), v in np.ndenumerate(values[ctl]):
-            ax.text(xi, yi, f"{v:.2g}", ha="center", va="center", fontsize=6, color="w" if v < mid else "k")
-    fig.colorbar(im, ax=axes[0].tolist(), label=label)
+            ax.text(xi, yi, f"{v:.2g}", ha="center", va="center", fontsize=6, color="w" if norm(v) < 0.5 else "k")
+    fig.colorbar(images[ctls[-1]], ax=axes[0].tolist(), label=label)
     files.save_figure(fig, path)
+    painted = {ctl: im.to_rgba(im.get_array()) for ctl, im in images.items()}
     plt.close(fig)
+    return painted
 
 
 def line_figure(xname: str, xs, values: dict, label: str, path: str):

@@ -25,6 +25,10 @@ SUMMARY_KEYS = ("violation_rate_runs", "violation_share_samples", "max_abs_e1_p5
                 "max_abs_e1_max", "max_abs_e1_after_p95", "rms_e1_mean", "peak_abs_u_max", "tv_u_mean",
                 "rms_du_mean", "saturated_share_mean", "diverged")
 RETIRED = {"violation_rate": ("violation_rate_runs", "violation_share_samples")}
+# the values each statistic can take (shares and rates in [0, 1], everything else >= 0): a
+# figure's colour scale stays inside them
+BOUNDS = {k: (0.0, 1.0) if k in ("violation_rate_runs", "violation_share_samples", "saturated_share_mean")
+          else (0.0, float("inf")) for k in SUMMARY_KEYS}
 
 # the per-run columns a summary reads (metrics-dict keys and runs.csv columns alike)
 INPUTS = ("max_abs_e1", "max_abs_e1_after", "rms_e1", "peak_abs_u", "tv_u", "rms_du", "saturated_share",

@@ -150,7 +150,8 @@ def write_outputs(r: Resolved, rows, out: str, with_figures: bool = True) -> lis
             xs, ys = sw.params[0].grid(), sw.params[1].grid()
             # product order: the first parameter varies slowest -> rows = x, transpose for (y, x)
             grids = {c: v.reshape(len(xs), len(ys)).T for c, v in vals.items()}
-            figures.heatmap_figure(names[0], xs, names[1], ys, grids, label, os.path.join(out, "heatmap.png"))
+            figures.heatmap_figure(names[0], xs, names[1], ys, grids, label, os.path.join(out, "heatmap.png"),
+                                   bounds=stats.BOUNDS[sw.metric])
         elif len(sw.params) == 1:
             order = np.argsort(r.points[:, 0])
             figures.line_figure(names[0], r.points[order, 0], {c: v[order] for c, v in vals.items()},
