@@ -150,3 +150,18 @@ def test_feasibility_of_a_sine_by_hand():
         want = A * w * math.hypot(J * w, b) + pl.Fc_m + pl.Fc_l
         assert got == pytest.approx(want, rel=1e-5)
     assert u[1] > u[0] + 5  # the second plant's own inertia and damping were used
+
+
+def test_records_with_retired_names_are_read_under_the_one_name():
+    msgs = []
+    old = {"anfc": {"p95_max_abs_e1_after": 0.01, "n_diverged": 2, "rms_e1_mean": 0.1},
+           "history": [{"violation_rate_per_surface": [0.0, 0.1, 0.0, 0.0]}]}
+    new = stats.upgrade_names(old, "history.json", log=msgs.append)
+    assert new == {"anfc": {"max_abs_e1_after_p95": 0.01, "diverged": 2, "rms_e1_mean": 0.1},
+                   "history": [{"violation_fraction_per_surface": [0.0, 0.1, 0.0, 0.0]}]}
+    assert msgs == ["history.json: read retired names 'n_diverged' as 'diverged', 'p95_max_abs_e1_after' as "
+                    "'max_abs_e1_after_p95', 'violation_rate_per_surface' as 'violation_fraction_per_surface'"]
+    assert stats.upgrade_names(new, "x", log=msgs.append) == new and len(msgs) == 1  # nothing retired: silent
+    assert all(v in stats.SUMMARY_KEYS or v == "violation_fraction_per_surface" for v in stats.RENAMED.values())
+    with pytest.raises(ValueError, match=r"^ck: holds both 'n_diverged' and 'diverged'"):
+        stats.upgrade_names({"n_diverged": 1, "diverged": 1}, "ck")

@@ -25,6 +25,10 @@ SUMMARY_KEYS = ("violation_rate_runs", "violation_share_samples", "max_abs_e1_p5
                 "max_abs_e1_max", "max_abs_e1_after_p95", "rms_e1_mean", "peak_abs_u_max", "tv_u_mean",
                 "rms_du_mean", "saturated_share_mean", "diverged")
 RETIRED = {"violation_rate": ("violation_rate_runs", "violation_share_samples")}
+# names that meant the same as a statistic's (or metric's) one name, used in records written
+# before issue 18 (tuning's history.json, checkpoints): ``upgrade_names`` reads them
+RENAMED = {"p95_max_abs_e1_after": "max_abs_e1_after_p95", "n_diverged": "diverged",
+           "violation_rate_per_surface": "violation_fraction_per_surface"}
 # the values each statistic can take (shares and rates in [0, 1], everything else >= 0): a
 # figure's colour scale stays inside them
 BOUNDS = {k: (0.0, 1.0) if k in ("violation_rate_runs", "violation_share_samples", "saturated_share_mean")
@@ -56,6 +60,36 @@ def check_key(key: str, where: str) -> str:
     if key not in SUMMARY_KEYS:
         raise ValueError(f"{where} must be one of {list(SUMMARY_KEYS)}, got {key!r}")
     return key
+
+
+def upgrade_names(record, where: str, renamed: Mapping[str, str] = RENAMED, log=None):
+    """``record`` (a dict, nested dicts and lists included) with every retired key under its
+    current name; one message on stderr (or to ``log``) names what was renamed, in ``where``.
+    A record holding both names of one meaning is refused (ValueError)."""
+    import sys
+
+    seen = set()
+
+    def walk(x):
+        if isinstance(x, list):
+            return [walk(v) for v in x]
+        if not isinstance(x, dict):
+            return x
+        out = {}
+        for k, v in x.items():
+            new = renamed.get(k, k)
+            if new != k:
+                seen.add(k)
+                if new in x:
+                    raise ValueError(f"{where}: holds both {k!r} and {new!r} (one meaning, two names)")
+            out[new] = walk(v)
+        return out
+
+    res = walk(record)
+    if seen:
+        msg = f"{where}: read retired names " + ", ".join(f"{k!r} as {renamed[k]!r}" for k in sorted(seen))
+        (log or (lambda m: print(m, file=sys.stderr)))(msg)
+    return res
 
 
 def fmt(v, spec: str) -> str:
