@@ -31,6 +31,7 @@ def test_agree_digits_by_hand():
     assert peer_control.agree_digits(1234.4, 1234.0) and not peer_control.agree_digits(1235.0, 1234.0)
 
 
+@pytest.mark.slow
 def test_python_control_pid_is_the_projects_pid():
     """The peer worker on 0.5 s of paper case 1 (max|e1| over t ≥ 0.25 s).
 
@@ -121,6 +122,7 @@ def test_sine_batch_equals_the_per_run_references():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow
 def test_scale_worker_on_cpu_sweeps_to_its_cap():
     cfg = {"dtype": "float32", "steps": 50, "log2_min": 4, "log2_max_gpu": 20, "log2_max_cpu": 5,
            "point_budget_s": 60.0, "total_budget_s": 120.0, "mem_fraction": 0.5}
@@ -132,6 +134,7 @@ def test_scale_worker_on_cpu_sweeps_to_its_cap():
         assert r["steps_per_second"] == pytest.approx(r["batch"] * 50 / r["seconds"], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_scale_worker_stops_on_its_budgets():
     base = {"dtype": "float32", "steps": 50, "log2_min": 4, "log2_max_gpu": 20, "log2_max_cpu": 6,
             "point_budget_s": 60.0, "total_budget_s": 120.0, "mem_fraction": 0.5}
@@ -141,6 +144,7 @@ def test_scale_worker_stops_on_its_budgets():
     assert slow["batch"] == 16 and slow["steps_per_second"] > 0 and "> point budget" in slow["stopped"]
 
 
+@pytest.mark.slow
 def test_device_gpu_without_a_gpu_exits_2_and_writes_nothing(tmp_path):
     probe = subprocess.run([sys.executable, "-c", "import jax; print(jax.devices()[0].platform)"],
                            stdout=subprocess.PIPE, text=True)

@@ -13,6 +13,9 @@ from anfc_jax.config import presets  # noqa: E402
 from anfc_jax.sim import references  # noqa: E402
 from anfc_jax.sim.rollout import batch_rollout  # noqa: E402
 
+# every test compiles its own closed loops against a second implementation: the full suite's
+pytestmark = pytest.mark.slow
+
 
 @pytest.mark.parametrize("controller", ["anfc", "anc"])
 def test_numpy_reference_agrees_with_jax(controller):

@@ -12,6 +12,7 @@ from anfc_jax import cli
 from anfc_jax.config import presets
 
 
+@pytest.mark.slow
 def test_reproduce_writes_figures_and_table(tmp_path, capsys):
     out = tmp_path / "rep"
     assert cli.main(["reproduce", "--preset", "default", "--out", str(out), "--horizon", "3"]) == 0
@@ -111,6 +112,7 @@ def test_bad_input_exits_2_with_one_line_and_keeps_results(tmp_path, capsys, arg
     assert sorted(os.listdir(out)) == ["metrics.json"]
 
 
+@pytest.mark.slow
 def test_console_script_exit_status(tmp_path):
     r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", "reproduce", "--preset", "nosuch",
                         "--out", str(tmp_path)], capture_output=True, text=True)
@@ -120,6 +122,7 @@ def test_console_script_exit_status(tmp_path):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_plugins_are_imported_only_for_their_command_and_help_is_plain_text():
     """A built-in command imports no plugin (``anfc study`` would import tuning and optax); the
     top-level help still lists the plugins, and shows no RST markup."""

@@ -63,13 +63,15 @@ def test_breakdown_and_worst_cases():
 
 # ----------------------------------------------------------------------------- end to end
 
-N, H = 10, 0.5
+# N = 10 cases in 2 chunks of 5: each chunk holds every family (one static structure, so one
+# compiled program per controller for both chunks)
+N, H, CHUNK = 10, 0.5, 5
 
 
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("cmp") / "out")
-    rc = batch_cli.main(["compare", "--n", str(N), "--horizon", str(H), "--chunk", "4", "--seed", "5",
+    rc = batch_cli.main(["compare", "--n", str(N), "--horizon", str(H), "--chunk", str(CHUNK), "--seed", "5",
                          "--worst", "1", "--no-progress", "--out", out])
     assert rc == 0
     return out
@@ -92,6 +94,7 @@ def _hand_summary(rs):
     }
 
 
+@pytest.mark.slow
 def test_compare_writes_table_rows_and_figures(small_run):
     out = small_run
     rows = batch.read_csv(os.path.join(out, "runs.csv"))
@@ -139,6 +142,7 @@ def test_cdf_figure_draws_the_rows(tmp_path):
     assert got[("max_abs_e1_after", "pid")] == (pytest.approx([5.0]), pytest.approx([0.5]))
 
 
+@pytest.mark.slow
 def test_rows_match_independent_single_runs(small_run):
     """Row (controller, case) equals a plain jitted rollout of that case's reference and plant."""
     rows = {(r["controller"], r["case"]): r for r in batch.read_csv(os.path.join(small_run, "runs.csv"))}
@@ -169,12 +173,30 @@ def _snapshot(d):
 
 @pytest.mark.parametrize("extra, needle", [
     (["--n", "0"], "--n must be an integer > 0"),
+    (["--seed", "-1"], "--seed must be an integer >= 0, got -1"),
+    (["--ramp", "-0.5"], "--ramp must be >= 0 (0 = raw references), got -0.5"),
+    (["--chunk", "0"], "--chunk must be an integer > 0, got 0"),
     (["--families", "sine,square"], "unknown reference family 'square'"),
     (["--plants", "nominal,wobbly"], "unknown plant draw 'wobbly'"),
     (["--preset-anc", "/nonexistent/tuned.toml"], "cannot read preset file"),
     (["--plant-variation", "150"], "--plant-variation must be"),
+])
+def test_bad_options_exit_2_and_write_nothing(tmp_path, capsys, extra, needle):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("earlier result")
+    rc = batch_cli.main(["compare", "--n", str(N), "--horizon", str(H), "--no-progress", "--out", str(out), *extra])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and needle in err[0] and err[0].startswith("anfc: error:"), err
+    assert sorted(os.listdir(out)) == ["keep.txt"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("extra, needle", [
     (["--seed", "6"], "different configuration"),  # resume with another configuration
     (["--chunk", "3"], "--chunk 3 differs"),
+    (["--families", "sine,square"], "unknown reference family 'square'"),  # checked before the stored run
 ])
 def test_bad_input_exit_2_results_untouched(small_run, capsys, extra, needle):
     before = _snapshot(small_run)
@@ -187,6 +209,7 @@ def test_bad_input_exit_2_results_untouched(small_run, capsys, extra, needle):
     assert _snapshot(small_run) == before
 
 
+@pytest.mark.slow
 def test_fresh_run_refuses_existing_results(small_run, capsys):
     before = _snapshot(small_run)
     rc = batch_cli.main(["compare", "--n", str(N), "--horizon", str(H), "--seed", "5", "--out", small_run])
@@ -194,15 +217,17 @@ def test_fresh_run_refuses_existing_results(small_run, capsys):
     assert _snapshot(small_run) == before
 
 
+@pytest.mark.slow
 def test_resume_of_finished_run_recomputes_nothing(small_run, capsys):
     before = open(os.path.join(small_run, "runs.csv")).read()
     rc = batch_cli.main(["compare", "--n", str(N), "--horizon", str(H), "--seed", "5", "--worst", "1",
                          "--no-progress", "--no-figures", "--out", small_run, "--resume"])
     assert rc == 0
-    assert "3 of 3 chunks already done" in capsys.readouterr().err
+    assert f"{-(-N // CHUNK)} of {-(-N // CHUNK)} chunks already done" in capsys.readouterr().err
     assert open(os.path.join(small_run, "runs.csv")).read() == before
 
 
+@pytest.mark.slow
 def test_real_anfc_cli_and_cases_independent_of_n(small_run, tmp_path, capsys):
     """`anfc compare` through the main CLI; a case's row does not depend on N."""
     from anfc_jax import cli

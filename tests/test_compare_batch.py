@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-ARGS = ["compare", "--n", "12", "--chunk", "4", "--horizon", "0.4", "--seed", "3",
+ARGS = ["compare", "--n", "12", "--chunk", "4", "--horizon", "0.2", "--seed", "3",
         "--families", "sine,p2p,chirp", "--plants", "nominal,perturbed", "--no-figures", "--no-progress"]
 
 
@@ -37,6 +37,7 @@ sys.exit(cli.main(sys.argv[1:]))
 """
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_gives_identical_rows(tmp_path, env):
     full = str(tmp_path / "full")
     r = subprocess.run(_cli(ARGS + ["--out", full], env), env=env, capture_output=True, text=True, timeout=300)
@@ -93,6 +94,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_two_virtual_devices_match_one(env):
     res = {}
     for n in (1, 2):

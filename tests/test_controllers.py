@@ -48,12 +48,12 @@ def test_derived_surface_law_is_exactly_linear_inside_the_funnel():
 
 
 @pytest.fixture(scope="module")
-def small_error_runs():
+def small_error_runs(loop_cfg):
     """Slow small sine (0.5 rad, 4 s) with constant funnels, so the t → ∞ matching holds at all times."""
     d = presets.get("default")
     anfc = dataclasses.replace(d.anfc, phi0=(0.0,) * 4)
     d = d.replace(anfc=anfc, anc=matched_anc(anfc, "derived"))
-    cfg = d.sim.replace(horizon=3.0)
+    cfg = loop_cfg
     ref = references.sine(0.5, 4.0, ramp=1.0)
     after = slice(int(round(1.0 / cfg.h)), None)
 
@@ -155,9 +155,9 @@ def test_default_pid_is_rigid_feedforward_and_paper_pid_printed():
 
 # ------------------------------------------------------------------ saturation compensation
 
-def test_compensation_is_inactive_while_u_is_not_clipped():
+def test_compensation_is_inactive_while_u_is_not_clipped(loop_cfg):
     d = presets.get("default")
-    cfg = d.sim.replace(horizon=1.0)
+    cfg = loop_cfg
     ref = references.paper_case("case1", d.ramp)
     for c in ("anfc", "anc"):
         on = rollout(c, d.params(c), d.plant, ref, d.spec, cfg)
@@ -166,14 +166,14 @@ def test_compensation_is_inactive_while_u_is_not_clipped():
         np.testing.assert_array_equal(np.asarray(on.record.u_cmd), np.asarray(off.record.u_cmd))
 
 
-def test_compensation_keeps_weights_bounded_on_an_infeasible_reference():
+def test_compensation_keeps_weights_bounded_on_an_infeasible_reference(loop_cfg):
     """0.5 rad at 3 Hz needs 1.29·u_max on the rigid body: bounded Ŵ with the compensation, wind-up without."""
     d = presets.get("default")
     m = d.model
     A, w = 0.5, 2 * np.pi * 3.0
     demand = A * w * np.hypot(m.b_m + m.b_l, (m.J_m + m.J_l) * w)
     assert demand > 1.2 * d.plant.u_max
-    cfg = d.sim.replace(horizon=3.0)
+    cfg = loop_cfg
     ref = references.sine(A, 1 / 3.0, ramp=1.0)
     P = d.params("anfc")
     on = rollout("anfc", P, d.plant, ref, d.spec, cfg)

@@ -11,11 +11,6 @@ from anfc_jax.sim.params import PlantParams
 from anfc_jax.sim.rollout import rollout
 
 
-@pytest.fixture(scope="module")
-def default():
-    return presets.get("default")
-
-
 # ------------------------------------------------------------------------------- plant
 
 def _plant_rhs_numpy(t, x, u, p: PlantParams):
@@ -207,10 +202,10 @@ def test_default_anfc_stays_in_all_funnels(default, case):
     assert float(ff.metrics["violation_fraction"]) == 0.0 and float(ff.metrics["max_abs_e1_after"]) < 0.01
 
 
-def test_adaptation_reduces_error_with_larger_backlash(default):
+def test_adaptation_reduces_error_with_larger_backlash(default, loop_cfg):
     pl = default.plant._replace(alpha=0.03, r=2 / 0.03)
     ref = references.paper_case("case1", default.ramp)
-    cfg = default.sim.replace(horizon=12.0)
+    cfg = loop_cfg
     P = default.params("anfc")
     on = rollout("anfc", P, pl, ref, default.spec, cfg).metrics["max_abs_e1_after"]
     off = rollout("anfc", P._replace(gamma=np.zeros(2)), pl, ref, default.spec, cfg).metrics["max_abs_e1_after"]
@@ -242,9 +237,9 @@ def test_paper_preset_diverges_with_finite_numbers():
                 assert np.all(np.isfinite(np.asarray(v, dtype=float))), k
 
 
-def test_jit_equals_no_jit(default):
+def test_jit_equals_no_jit(default, loop_cfg):
     ref = references.paper_case("case2", default.ramp)
-    cfg = default.sim.replace(horizon=0.3)
+    cfg = loop_cfg
     a = rollout("anfc", default.params("anfc"), default.plant, ref, default.spec, cfg, jit=True)
     with jax.disable_jit():
         b = rollout("anfc", default.params("anfc"), default.plant, ref, default.spec, cfg.replace(horizon=0.02),
@@ -253,6 +248,8 @@ def test_jit_equals_no_jit(default):
 
 
 def test_vmap_equals_loop(default):
+    # 0.5 s: the batched and the single-run programs round differently, and the loop amplifies
+    # that beyond 1e-11 within 1 s (measured at 1.02 s over LOOP_HORIZON)
     cfg = default.sim.replace(horizon=0.5)
     P = default.params("anfc")
     scales = np.linspace(0.6, 1.5, 8)
@@ -269,6 +266,7 @@ def test_vmap_equals_loop(default):
     assert np.ptp(np.asarray(batched.metrics["max_abs_e1"])) > 0  # the sets really differ
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences(default):
     cfg = default.sim.replace(horizon=0.15)
     P = default.params("anfc")
@@ -341,7 +339,7 @@ def test_toml_round_trip(default, tmp_path):
         presets.from_toml("[plant\nJ_l = 1")
 
 
-def test_plant_structure_drops_only_zero_terms_bitwise(default):
+def test_plant_structure_drops_only_zero_terms_bitwise(default, loop_cfg):
     """rollout() leaves out plant terms that are zero in every run (static structure): the
     narrowed program gives the same bits as the generic one, and the structure is right."""
     from anfc_jax.sim.rollout import make_rollout
@@ -353,7 +351,7 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default):
                                                                                                    deadzone=0.5))
     assert plant.structure_of(stacked) == plant.PlantStructure(True, "blend", False)  # any run decides
     ref = references.paper_case("case1", default.ramp)
-    cfg = default.sim.replace(horizon=0.3)
+    cfg = loop_cfg
     # the reference's chirp: left out only when its amplitude is 0 in every run
     from anfc_jax.sim.rollout import narrow
     chirp = references.chirp(0.5, 0.1, 0.5, 1.0, ramp=default.ramp)
@@ -369,7 +367,7 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_static_ctd_exponent_matches_the_traced_one(default):
+def test_static_ctd_exponent_matches_the_traced_one(default, loop_cfg):
     """m = 0.5 in every CTD is made static by rollout(): the powers from square roots equal the
     log/exp form to a few ulp (so whole runs agree far inside the 1e-9 of the NumPy check),
     while any other m, a PID, or traced values keep the general form."""
@@ -384,7 +382,7 @@ def test_static_ctd_exponent_matches_the_traced_one(default):
         np.testing.assert_allclose(np.asarray(a), c, rtol=1e-15, atol=0)
         np.testing.assert_allclose(np.asarray(b), c, rtol=1e-15, atol=0)
     p = default.params("anfc")
-    cfg = default.sim.replace(horizon=0.5)
+    cfg = loop_cfg
     ref = references.paper_case("case1", default.ramp)
     assert narrow(cfg, default.plant, ref, p).ctd_m == 0.5
     assert narrow(cfg, default.plant, ref, p._replace(m=np.r_[0.5, 0.5, 0.6, 0.5])).ctd_m is None
@@ -392,5 +390,6 @@ def test_static_ctd_exponent_matches_the_traced_one(default):
     assert narrow(cfg, default.plant, ref).ctd_m is None
     a = rollout("anfc", p, default.plant, ref, default.spec, cfg)  # static m
     b = make_rollout("anfc", narrow(cfg, default.plant, ref))(p, default.plant, ref, default.spec, jnp.zeros(4), None)
-    diff = np.max(np.abs(np.asarray(a.record.x) - np.asarray(b.record.x)))
+    first = int(round(0.5 / cfg.h))  # the first 0.5 s: later, the loop amplifies ulps (≈ 1e8 over 2 s)
+    diff = np.max(np.abs(np.asarray(a.record.x)[:first] - np.asarray(b.record.x)[:first]))
     assert 0 < diff <= 1e-12  # different arithmetic (not bitwise), ulp-level

@@ -16,30 +16,30 @@ def _leaves_equal(a, b):
     return all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
-H = 6.0
+H, N = 6.0, 10  # one horizon and one batch size: the peak search (jitted per shape) compiles once
 
 
 @pytest.fixture(scope="module")
 def batch():
-    return families.generate(range(10), families.FAMILIES, seed=7, horizon=H, ramp=1.0)
+    return families.generate(range(N), families.FAMILIES, seed=7, horizon=H, ramp=1.0)
 
 
 def test_deterministic_and_chunk_independent(batch):
     refs, fams = batch
-    again, fams2 = families.generate(range(10), families.FAMILIES, seed=7, horizon=H, ramp=1.0)
+    again, fams2 = families.generate(range(N), families.FAMILIES, seed=7, horizon=H, ramp=1.0)
     assert _leaves_equal(refs, again) and fams == fams2
     part, _ = families.generate([3, 8], families.FAMILIES, seed=7, horizon=H, ramp=1.0)
     sub = jax.tree_util.tree_map(lambda x: x[np.array([3, 8])], refs)
     assert _leaves_equal(part, sub)
-    other, _ = families.generate(range(10), families.FAMILIES, seed=8, horizon=H, ramp=1.0)
+    other, _ = families.generate(range(N), families.FAMILIES, seed=8, horizon=H, ramp=1.0)
     assert not np.allclose(other.amp, refs.amp)
     assert fams == list(families.FAMILIES) * 2
 
 
 @pytest.mark.parametrize("ramp", [1.0, 0.5])
 def test_start_from_rest_and_exact_derivative(ramp):
-    refs, fams = families.generate(range(10), families.FAMILIES, seed=1, horizon=H, ramp=ramp)
-    for i in range(10):
+    refs, fams = families.generate(range(N), families.FAMILIES, seed=1, horizon=H, ramp=ramp)
+    for i in range(N):
         r = _one(refs, i)
         x0, d0 = references.value_and_derivative(r, jnp.zeros(()))
         assert abs(float(x0)) < 1e-12 and abs(float(d0)) < 1e-12, fams[i]
@@ -52,8 +52,8 @@ def test_start_from_rest_and_exact_derivative(ramp):
 
 
 def test_raw_p2p_still_starts_at_rest():
-    refs = families.generate_family("p2p", 4, seed=2, horizon=H, ramp=0.0)
-    for i in range(4):
+    refs = families.generate_family("p2p", N, seed=2, horizon=H, ramp=0.0)
+    for i in range(N):
         x0, d0 = references.value_and_derivative(_one(refs, i), jnp.zeros(()))
         assert float(x0) == 0.0 and float(d0) == 0.0
         r = _one(refs, i)
@@ -71,16 +71,16 @@ def test_feasible_speed_and_acceleration(batch):
 
 
 def test_family_specific_structure():
-    bl = families.generate_family("bandlimited", 6, seed=3, horizon=H)
+    bl = families.generate_family("bandlimited", N, seed=3, horizon=H)
     assert np.all(np.asarray(bl.freq) <= 0.8) and np.all(np.asarray(bl.freq) > 0)
     assert np.all(np.count_nonzero(np.asarray(bl.amp), axis=1) == references.N_SINES)
-    ch = families.generate_family("chirp", 3, seed=3, horizon=H)
+    ch = families.generate_family("chirp", N, seed=3, horizon=H)
     np.testing.assert_array_equal(np.asarray(ch.chirp_T), H)
     assert np.all(np.asarray(ch.chirp_f1) > np.asarray(ch.chirp_f0))
-    ms = families.generate_family("multisine", 8, seed=3, horizon=H)
+    ms = families.generate_family("multisine", N, seed=3, horizon=H)
     n = np.count_nonzero(np.asarray(ms.amp), axis=1)
     assert np.all((n >= 2) & (n <= 4))
-    s = families.generate_family("sine", 5, seed=3, horizon=H)
+    s = families.generate_family("sine", N, seed=3, horizon=H)
     assert np.all(np.count_nonzero(np.asarray(s.amp), axis=1) == 1)
     assert np.all((1 / np.asarray(s.freq)[:, 0] >= 2.0) & (1 / np.asarray(s.freq)[:, 0] <= 8.0))
 

@@ -68,6 +68,7 @@ def _check_outcome(rc, err, out, before, starts):
             assert all(x is None or isinstance(x, bool) or math.isfinite(x) for x in vals), (k, v)
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(key=st.sampled_from(_keys()), value=HOSTILE)
 def test_mutated_preset_value(tmp_path, capsys, key, value):
@@ -95,6 +96,7 @@ def test_unknown_keys_and_tables(tmp_path, capsys, section, name, value):
     _check_outcome(rc, err, out, before, starts)
 
 
+@pytest.mark.slow
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(J_l=st.floats(0.02, 2.0), k=st.floats(100.0, 5000.0), alpha=st.floats(0.0, 0.05),
        kscale=st.floats(0.3, 3.0), amp=st.floats(0.0, 9.0), period=st.floats(0.5, 10.0),

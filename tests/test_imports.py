@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BENCH = os.path.join(ROOT, "benchmarks")
 # imports inside functions that may point back up the graph (each with the reason it stays)
@@ -60,6 +62,7 @@ print(json.dumps(failed))
 """
 
 
+@pytest.mark.slow
 def test_every_module_imports_first_in_a_fresh_interpreter():
     names = [m for pkg in ("anfc_jax", "tuning", "benchmarks") for m in _modules(pkg)]
     assert "anfc_jax.config.builtins" in names and "common" in names

@@ -8,7 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-ARGS = ["compare", "--n", "6", "--chunk", "4", "--horizon", "0.2", "--seed", "2", "--families", "sine,p2p",
+# one compare for every test of the module (3 chunks: a kill after the first one leaves work to
+# resume), so its compiled programs are shared through the session's compilation cache
+ARGS = ["compare", "--n", "6", "--chunk", "2", "--horizon", "0.2", "--seed", "2", "--families", "sine,p2p",
         "--plants", "nominal,perturbed", "--no-figures", "--no-progress"]
 
 
@@ -32,19 +34,28 @@ def _two(args, env, timeout=300):
     return [p.returncode for p in procs], outs
 
 
-def test_two_process_compare_equals_one_process(tmp_path, env):
+@pytest.fixture(scope="module")
+def two_process_rows(env, tmp_path_factory):
+    """(runs.csv, stderr of process 0) of the compare run by two processes of one CPU device each."""
+    two = str(tmp_path_factory.mktemp("two") / "out")
+    rcs, outs = _two(ARGS + ["--out", two], env)
+    assert rcs == [0, 0], [o[1][-2000:] for o in outs]
+    return open(os.path.join(two, "runs.csv")).read(), outs[0][1]
+
+
+@pytest.mark.slow
+def test_two_process_compare_equals_one_process(tmp_path, env, two_process_rows):
     """Byte-identical runs.csv: two processes of one CPU device each against one process with two
     (virtual) devices, i.e. the same global device count and the same per-device batches. (A
     different device count may change the last bit where XLA vectorises lanes differently.)"""
-    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    one = str(tmp_path / "one")
     env1 = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", one], env=env1, capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    rcs, outs = _two(ARGS + ["--out", two], env)
-    assert rcs == [0, 0], [o[1][-2000:] for o in outs]
-    assert "2 process(es)" in outs[0][1]
-    assert open(os.path.join(two, "runs.csv")).read() == open(os.path.join(one, "runs.csv")).read()
+    rows, log = two_process_rows
+    assert "2 process(es)" in log
+    assert rows.count("\n") == 1 + 3 * 6 and rows == open(os.path.join(one, "runs.csv")).read()
 
 
 def test_bad_process_arguments_exit_2(tmp_path, capsys):
@@ -61,6 +72,7 @@ def test_bad_process_arguments_exit_2(tmp_path, capsys):
         assert not out.exists()
 
 
+@pytest.mark.slow
 def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env):
     """--cpu-devices N splits a CPU host into N JAX devices (the compare runs on them and says
     so); a device count in XLA_FLAGS wins; 0 or a word is refused with one line and exit 2."""
@@ -106,15 +118,23 @@ print(json.dumps({"loss": float(L), "grad": np.asarray(g).tolist(),
 """
 
 
-def test_data_parallel_tuning_gradient_equals_one_device(env):
+@pytest.fixture(scope="module")
+def one_device_gradient(env):
+    """Loss and gradient of GRAD_SCRIPT's job on one device (what the two tests below compare with)."""
+    e = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    r = subprocess.run([sys.executable, "-c", GRAD_SCRIPT, "1"], env=e, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_data_parallel_tuning_gradient_equals_one_device(env, one_device_gradient):
     """anfc-tune's batch sharded over two devices: loss and gradient equal one device to 1e-12."""
-    res = {}
-    for n in (1, 2):
-        e = dict(env, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        r = subprocess.run([sys.executable, "-c", GRAD_SCRIPT, str(n)], env=e, capture_output=True, text=True,
-                           timeout=300)
-        assert r.returncode == 0, r.stderr[-3000:]
-        res[n] = json.loads(r.stdout.strip().splitlines()[-1])
+    res = {1: one_device_gradient}
+    e = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    r = subprocess.run([sys.executable, "-c", GRAD_SCRIPT, "2"], env=e, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res[2] = json.loads(r.stdout.strip().splitlines()[-1])
     assert res[2]["sharded"] == 2 and res[1]["sharded"] == 1
     assert abs(res[2]["loss"] - res[1]["loss"]) <= 1e-12 * abs(res[1]["loss"])
     g1, g2 = (np.asarray(res[n]["grad"]) for n in (1, 2))
@@ -122,11 +142,10 @@ def test_data_parallel_tuning_gradient_equals_one_device(env):
     assert np.max(np.abs(g1)) > 1e-6
 
 
-def test_two_process_tuning_step_equals_one_process(env):
+@pytest.mark.slow
+def test_two_process_tuning_step_equals_one_process(env, one_device_gradient):
+    one = one_device_gradient
     e = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=1")
-    r = subprocess.run([sys.executable, "-c", GRAD_SCRIPT, "1"], env=e, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    one = json.loads(r.stdout.strip().splitlines()[-1])
     port = _port()
     procs = [subprocess.Popen([sys.executable, "-c", GRAD_SCRIPT, "2", str(i), str(port)], env=e,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
@@ -139,7 +158,8 @@ def test_two_process_tuning_step_equals_one_process(env):
         assert np.max(np.abs(np.asarray(two["grad"]) - np.asarray(one["grad"]))) <= 1e-12 * np.max(np.abs(one["grad"]))
 
 
-def test_killed_two_process_compare_resumes_to_the_same_rows(tmp_path, env):
+@pytest.mark.slow
+def test_killed_two_process_compare_resumes_to_the_same_rows(tmp_path, env, two_process_rows):
     """Both processes SIGKILLed after the first chunk, then both restarted with --resume: the rows
     of an uninterrupted run (the stale lock of the dead writer is taken over)."""
     import signal
@@ -147,10 +167,8 @@ def test_killed_two_process_compare_resumes_to_the_same_rows(tmp_path, env):
 
     from test_compare_batch import PAUSED_CLI
 
-    args = ARGS + ["--chunk", "2"]
-    full, part = str(tmp_path / "full"), str(tmp_path / "killed")
-    rcs, outs = _two(args + ["--out", full], env)
-    assert rcs == [0, 0], [o[1][-2000:] for o in outs]
+    args = ARGS
+    part = str(tmp_path / "killed")
     port = _port()
     procs = [subprocess.Popen([sys.executable, "-c", PAUSED_CLI, *args, "--out", part, "--coordinator",
                                f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)], env=env,
@@ -167,4 +185,4 @@ def test_killed_two_process_compare_resumes_to_the_same_rows(tmp_path, env):
     rcs, outs = _two(args + ["--out", part, "--resume"], env)
     assert rcs == [0, 0], [o[1][-2000:] for o in outs]
     assert "resuming: 1 of 3 chunks already done" in outs[0][1]
-    assert open(os.path.join(part, "runs.csv")).read() == open(os.path.join(full, "runs.csv")).read()
+    assert open(os.path.join(part, "runs.csv")).read() == two_process_rows[0]

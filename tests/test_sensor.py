@@ -39,7 +39,7 @@ def _same(a, b, rtol=0.0):
             np.testing.assert_array_equal(np.asarray(la), np.asarray(lb))
 
 
-@pytest.mark.parametrize("c", ["anfc", "pid"])
+@pytest.mark.parametrize("c", ["anfc", pytest.param("pid", marks=pytest.mark.slow)])
 def test_null_sensor_equals_ideal_loop_bitwise(default, c):
     ideal = _run(default, c, default.sim)
     assert ideal.record.x_meas is None and ideal.record.measured is ideal.record.x
@@ -95,6 +95,7 @@ def test_delay_shifts_the_applied_torque_by_d_samples(default, d):
     assert np.max(np.abs(np.asarray(_run(default, "anfc", default.sim).record.u) - u)) > 1e-3
 
 
+@pytest.mark.slow
 def test_noise_is_a_seeded_sample_path(default):
     sig = (2e-4, 5e-5)
     mk = lambda seed: sensor.from_spec(_spec(noise_load=sig[0], noise_motor=sig[1], speed="difference", seed=seed))
@@ -173,6 +174,7 @@ def test_speed_estimates_of_a_slow_sine_within_derived_bounds():
     assert 0.95 * bound <= el <= 1.01 * bound, (el, bound)  # discrete (bw·h = 0.05): within 1 %
 
 
+@pytest.mark.slow
 def test_straight_through_quantiser_and_gradient_of_a_quantised_run(default):
     step = 2 * np.pi / 1000
     assert float(jax.grad(sensor.quantize)(0.3, step)) == 1.0

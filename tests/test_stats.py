@@ -23,7 +23,7 @@ def paper_diverged():
     """The paper preset taken literally on paper case 1 (3 s): ANFC diverges within 0.2 s,
     long before its 2 s transient."""
     p = presets.load("paper")
-    cfg = p.sim.replace(horizon=3.0, record=False)
+    cfg = p.sim.replace(horizon=3.0)  # as test_core's paper run: one compiled program for both
     m = rollout("anfc", p.params("anfc"), p.plant, references.paper_case("case1", p.ramp), p.spec, cfg).metrics
     return p, {k: np.asarray(v) for k, v in m.items()}
 
@@ -61,10 +61,10 @@ def test_a_run_with_no_live_sample_has_no_statistics():
     assert float(m["violation_fraction"]) == 1.0 and float(m["tv_u"]) == 0.0
 
 
-def test_rms_du_and_saturated_share_against_the_trajectory():
+def test_rms_du_and_saturated_share_against_the_trajectory(loop_cfg):
     """rms_du from the rollout and the saturated share of acc_update, against the recorded u."""
     p = presets.load("default")
-    cfg = p.sim.replace(horizon=1.0, transient=0.5, record=True)
+    cfg = loop_cfg
     ref = references.paper_case("case1", 0.0)  # raw sine from rest: the torque limit is hit
     res = rollout("anfc", p.params("anfc"), p.plant, ref, p.spec, cfg)
     u = np.asarray(res.record.u)
@@ -76,7 +76,7 @@ def test_rms_du_and_saturated_share_against_the_trajectory():
     e = np.asarray(res.record.e)
     update = jax.jit(metrics.acc_update)
     for k in range(len(u)):
-        a = update(a, k * cfg.h, k * cfg.h >= 0.5, e[k], np.zeros(4, bool), np.zeros(4), u[k], False, cfg.h,
+        a = update(a, k * cfg.h, k * cfg.h >= cfg.transient, e[k], np.zeros(4, bool), np.zeros(4), u[k], False, cfg.h,
                    u_max=p.plant.u_max)
     assert float(metrics.acc_finish(a, jnp.array(False))["saturated_share"]) == pytest.approx(sat.mean(), rel=1e-12)
 
@@ -109,12 +109,12 @@ def test_summary_excludes_diverged_runs_from_percentiles():
     assert all(gone[k] is None for k in ("max_abs_e1_p50", "max_abs_e1_p95", "rms_e1_mean", "tv_u_mean"))
 
 
-def test_metrics_and_rows_entry_points_agree(paper_diverged, tmp_path):
+def test_metrics_and_rows_entry_points_agree(paper_diverged, tmp_path, loop_cfg):
     """summarize_metrics on a real batch (one diverged run, two good ones) equals summarize_rows on
     the CSV of the same runs, and its percentiles are those of the good runs only."""
     _, bad = paper_diverged
     p = presets.load("default")
-    cfg = p.sim.replace(horizon=3.0, record=False)
+    cfg = loop_cfg
     good = [rollout("anfc", p.params("anfc"), p.plant, references.paper_case(c, p.ramp), p.spec, cfg).metrics
             for c in references.PAPER_CASES]
     batch = {k: np.stack([np.asarray(g[k]) for g in good] + [bad[k]]) for k in bad}

@@ -137,6 +137,7 @@ def sweep_run(tmp_path_factory):
     return str(cfg), out
 
 
+@pytest.mark.slow
 def test_sweep_end_to_end(sweep_run):
     cfg, out = sweep_run
     rows = batch.read_csv(os.path.join(out, "runs.csv"))
@@ -172,6 +173,7 @@ def test_sweep_end_to_end(sweep_run):
     assert row["tv_u"] == pytest.approx(float(m["tv_u"]), rel=1e-9)
 
 
+@pytest.mark.slow
 def test_sweep_bad_input_exit_2(sweep_run, tmp_path, capsys):
     cfg, out = sweep_run
     before = open(os.path.join(out, "runs.csv")).read()
