@@ -138,9 +138,9 @@ def run_all(conf, only):
         if section == "forward":
             for dtype in dict.fromkeys(r["dtype"] for r in c["runs"]):
                 recs += _spawn("forward", c, dtype)
-        elif section == "numpy":
+        elif section in ("numpy", "ops", "roofline"):  # one worker per dtype
             for dtype in c["dtypes"]:
-                recs += _spawn("numpy", c, dtype)
+                recs += _spawn(section, c, dtype)
         elif section == "grad":
             for T in c["steps"]:
                 for remat in c.get("remat", (False, True)):
@@ -156,12 +156,6 @@ def run_all(conf, only):
                 recs += _spawn("devices", c, c["dtype"])
         elif section == "check":
             recs += _spawn("check", c, "float64")
-        elif section == "ops":
-            for dtype in c["dtypes"]:
-                recs += _spawn("ops", c, dtype)
-        elif section == "roofline":
-            for dtype in c["dtypes"]:
-                recs += _spawn("roofline", c, dtype)
         elif section == "grad_tuning":
             for r in c["runs"]:
                 recs += _spawn("grad_tuning", r, c["dtype"])

@@ -7,7 +7,8 @@ no rule fails at import); a rule for a field the class does not have is skipped.
 of controllers come from the registry (``anfc_jax.sim.controllers``, ``Entry.section``); a
 controller without funnels of its own (``own_funnel=False``) has no funnel fields.
 
-API (presets, ``anfc simulate``'s [run], sweeps, ``anfc-tune`` options and studies call these):
+API (presets, ``anfc simulate``'s [run], sweeps and compare call these; the field rules and
+constructors are also the ones for any other command's options):
 
     SECTIONS                   {section: {field: Field}}: the tables of a preset file, in order
     TOP                        {key: Field} of the top level (name, description, base)
