@@ -152,7 +152,7 @@ def test_check_section_names_the_caller():
     with pytest.raises(ValueError, match=r"^sim \(--horizon\)\.transient must be in \[0, horizon=20\.0\)"):
         schema.check_section("sim", c, "sim (--horizon)")
     with pytest.raises(ValueError, match=r"^pid\.kd must be >= 0, got -3\.0$"):
-        presets.get("default").replace(pid=PIDParams(100.0, 2.0, -3.0)).validate()
+        schema.validate(presets.get("default").replace(pid=PIDParams(100.0, 2.0, -3.0)))
 
 
 # ------------------------------------------------------------------------- where the field lists come from
@@ -266,7 +266,7 @@ def test_tuned_values_as_numpy_scalars_are_written_as_plain_numbers():
     p = presets.get("default")
     p = p.replace(pid=PIDParams(*(np.float32(v) for v in p.pid)),
                   esn=dataclasses.replace(p.esn, n=np.int64(8), input_scale=np.array([0.2, 0.1, 10.0, 0.1])))
-    q = presets.from_toml(presets.to_toml(p.validate()))
+    q = presets.from_toml(presets.to_toml(schema.validate(p)))
     assert q.esn.n == 8 and q.esn.input_scale == (0.2, 0.1, 10.0, 0.1)
     assert q.pid.kp == float(np.float32(p.pid.kp))
 
