@@ -374,6 +374,7 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default, loop_cfg):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow  # two vmapped closed loops of its own per controller
 @pytest.mark.parametrize("controller", ["anfc", "anc", "pid"])
 def test_zero_shaft_damping_is_bitwise_the_program_without_it(default, controller):
     """c_s = 0 in plant and model: rollout() compiles neither damping term (the program before c_s
@@ -450,6 +451,7 @@ def test_dsc_law_cancels_the_shaft_damping_exactly(default):
         np.testing.assert_allclose(misses[1], (damping / pl.J_l, -damping / pl.J_m), rtol=1e-9)
 
 
+@pytest.mark.slow  # two vmapped closed loops of its own per controller
 @pytest.mark.parametrize("controller", ["anfc", "anc"])
 def test_dsc_loop_with_the_damping_in_its_model_behaves_as_designed(default, controller):
     """Closed loop, model = plant (c_s = 2 N·m·s/rad, ζ ≈ 0.3; no backlash or friction; Γ = 0): the
