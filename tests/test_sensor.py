@@ -39,7 +39,7 @@ def _same(a, b, rtol=0.0):
             np.testing.assert_array_equal(np.asarray(la), np.asarray(lb))
 
 
-@pytest.mark.parametrize("c", ["anfc", "pid"])
+@pytest.mark.parametrize("c", ["anfc", pytest.param("pid", marks=pytest.mark.slow)])
 def test_null_sensor_equals_ideal_loop_bitwise(default, c):
     ideal = _run(default, c, default.sim)
     assert ideal.record.x_meas is None and ideal.record.measured is ideal.record.x
@@ -95,6 +95,7 @@ def test_delay_shifts_the_applied_torque_by_d_samples(default, d):
     assert np.max(np.abs(np.asarray(_run(default, "anfc", default.sim).record.u) - u)) > 1e-3
 
 
+@pytest.mark.slow
 def test_noise_is_a_seeded_sample_path(default):
     sig = (2e-4, 5e-5)
     mk = lambda seed: sensor.from_spec(_spec(noise_load=sig[0], noise_motor=sig[1], speed="difference", seed=seed))
@@ -173,6 +174,7 @@ def test_speed_estimates_of_a_slow_sine_within_derived_bounds():
     assert 0.95 * bound <= el <= 1.01 * bound, (el, bound)  # discrete (bw·h = 0.05): within 1 %
 
 
+@pytest.mark.slow
 def test_straight_through_quantiser_and_gradient_of_a_quantised_run(default):
     step = 2 * np.pi / 1000
     assert float(jax.grad(sensor.quantize)(0.3, step)) == 1.0
@@ -210,10 +212,15 @@ def test_straight_through_quantiser_and_gradient_of_a_quantised_run(default):
 @pytest.mark.parametrize("field,value", [
     ("encoder_counts_load", -1), ("encoder_counts_motor", 1.5), ("noise_load", -1e-3),
     ("noise_motor", float("nan")), ("speed", "kalman"), ("speed_tau", 0.0), ("observer_bw", -5.0),
-    ("delay", -1), ("delay", 0.5), ("seed", -3)])
+    ("delay", -1), ("delay", 0.5), ("seed", -3), ("delay", 10001), ("encoder_counts_load", 2 ** 31),
+    ("seed", 2 ** 32)])
 def test_bad_sensor_spec_names_the_field(field, value):
-    with pytest.raises(ValueError, match=f"sensor\\.{field}"):
+    """The sensor model and the preset schema refuse the same values with the same message."""
+    with pytest.raises(ValueError, match=f"^sensor\\.{field} must be ") as direct:
         sensor.from_spec(_spec(**{field: value}))
+    with pytest.raises(ValueError) as via_schema:
+        presets.from_dict({"sensor": {field: value}})
+    assert str(via_schema.value) == str(direct.value)
 
 
 def test_non_ideal_config_needs_sensor_params_and_a_valid_structure(default):

@@ -12,7 +12,7 @@ import tomllib
 
 import numpy as np
 
-from .. import io
+from .. import files
 from ..config import presets, run, schema
 from ..sim import controllers
 from ..sim.references import PAPER_CASES
@@ -29,7 +29,7 @@ def _with_horizon(p: presets.Preset, horizon) -> presets.Preset:
         except ValueError as exc:
             raise ValueError(f"--horizon: {exc}") from None
         p = p.replace(sim=p.sim.replace(horizon=h))
-    return p.validate()
+    return schema.validate(p)
 
 
 def _summary(m: dict, controller: str, transient: float) -> dict:
@@ -117,10 +117,10 @@ def cmd_reproduce(args) -> int:
     for case in records:
         plots.plot_case(records[case], f"{CASE_TITLES[case]} — preset {preset.name}",
                         os.path.join(out, f"{case}.png"))
-    io.write_json(os.path.join(out, "metrics.json"), table)
+    files.write_json(os.path.join(out, "metrics.json"), table)
     md = metrics_markdown(table, preset)
-    io.write_text(os.path.join(out, "metrics.md"), md)
-    io.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
+    files.write_text(os.path.join(out, "metrics.md"), md)
+    files.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
     print(md)
     print(f"wrote {out}/metrics.json, metrics.md, case1.png, case2.png, preset.toml")
     return 0
@@ -131,14 +131,14 @@ def _load_config(args):
     if args.config is None:
         return _with_horizon(presets.load(args.preset), args.horizon), run.parse_run(
             {}, args.controller, args.case)
-    text = io.read_text(args.config, "--config")
+    text = files.read_text(args.config, "--config")
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"--config {args.config!r} is not valid TOML: {exc}") from None
     spec = run.parse_run(d.pop("run", {}), args.controller, args.case)
     base = presets.load(args.preset) if args.preset != "default" else None
-    return _with_horizon(presets.from_dict(d, base), args.horizon), spec
+    return _with_horizon(presets.from_dict(d, base, origin=args.config), args.horizon), spec
 
 
 def cmd_simulate(args) -> int:
@@ -150,12 +150,12 @@ def cmd_simulate(args) -> int:
     out = cliutil.prepare_out(args.out)
     res = _run_one(preset, controller, ref, None if spec.x0 is None else np.asarray(spec.x0, float))
     r = res.record
-    io.write_npz(os.path.join(out, "trajectory.npz"), t=r.t, x=r.x, x_d=r.x_d, xd_dot=r.xd_dot, u=r.u,
+    files.write_npz(os.path.join(out, "trajectory.npz"), t=r.t, x=r.x, x_d=r.x_d, xd_dot=r.xd_dot, u=r.u,
                  u_cmd=r.u_cmd, e=r.e, F=r.F, viol=r.viol, wnorm=r.wnorm, diverged=r.diverged,
                  x_meas=r.measured)
     m = _summary(metrics.to_python(res.metrics), controller, preset.sim.transient)
-    io.write_json(os.path.join(out, "metrics.json"), m)
-    io.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
+    files.write_json(os.path.join(out, "metrics.json"), m)
+    files.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
     key = f"max_abs_e1_after_{preset.sim.transient:g}s"
     print(f"{controller}: max|e1| after {preset.sim.transient:g} s = {_fmt(m[key])} rad, "
           f"share |e1| >= F1 = {_fmt(m['violation_fraction'])}, peak |u| = {_fmt(m['peak_abs_u'])} N·m, "
@@ -177,8 +177,10 @@ def cmd_presets(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = cliutil.Parser(prog="anfc", description=__doc__.splitlines()[0])
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``anfc`` parser. Plugins (``anfc.commands``) are imported only when needed: none for a
+    built-in ``command``, that one for a plugin's name, all of them otherwise (help, a typo)."""
+    ap = cliutil.Parser(prog="anfc", description=__doc__.splitlines()[0].replace("``", ""))
     sub = ap.add_subparsers(dest="command", required=True, parser_class=cliutil.Parser)
 
     def common(p, out_default):
@@ -207,7 +209,10 @@ def build_parser() -> argparse.ArgumentParser:
     from . import batch  # anfc compare / anfc sweep
 
     batch.register(sub)
-    for ep in _plugins():  # sub-commands of packages built on top (e.g. ``anfc study`` from tuning)
+    plugins = [] if command in sub.choices else _plugins()  # a built-in command imports no plugin
+    for ep in plugins:  # sub-commands of packages built on top (e.g. ``anfc study`` from tuning)
+        if command in {e.name for e in plugins} and ep.name != command:
+            continue  # not asked for: not imported (``anfc study`` imports optax)
         try:
             register = ep.load()
         except ModuleNotFoundError:  # an installed entry point whose package is not importable here
@@ -228,7 +233,9 @@ def _plugins():
 
 
 def _main(argv) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)  # the top level has no valued option
+    args = build_parser(command).parse_args(argv)
     return args.func(args)
 
 

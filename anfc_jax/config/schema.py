@@ -7,7 +7,8 @@ no rule fails at import); a rule for a field the class does not have is skipped.
 of controllers come from the registry (``anfc_jax.sim.controllers``, ``Entry.section``); a
 controller without funnels of its own (``own_funnel=False``) has no funnel fields.
 
-API (presets, ``anfc simulate``'s [run], sweeps, ``anfc-tune`` options and studies call these):
+API (presets, ``anfc simulate``'s [run], sweeps and compare call these; the field rules and
+constructors are also the ones for any other command's options):
 
     SECTIONS                   {section: {field: Field}}: the tables of a preset file, in order
     TOP                        {key: Field} of the top level (name, description, base)
@@ -19,8 +20,8 @@ API (presets, ``anfc simulate``'s [run], sweeps, ``anfc-tune`` options and studi
                                PlantParams, a SimConfig, ...) and its cross-field checks; ``where``
                                replaces the section in messages ("plant draw 3 (perturbed)")
     cross_check(section, values, where=None)   r <= 2/alpha, horizon >= h, transient < horizon
-    parse_preset(d, base=None) -> Preset       a TOML dict over ``base`` (or its ``base`` key,
-                               default "default"); unknown keys, wrong kinds and ranges raise
+    parse_preset(d, base) -> Preset            a TOML dict over the preset ``base`` (its ``base`` key is
+                               resolved by ``presets.from_dict``); unknown keys, wrong kinds and ranges raise
     with_values(preset, {path: value}) -> Preset   paths as in check(), entries of vectors
                                included; validated (a sweep point without a TOML round trip)
     validate(preset) -> preset, to_dict(preset) -> plain dict (TOML and JSON)
@@ -35,13 +36,13 @@ import dataclasses
 import re
 import typing
 
-from ..sim import controllers
+from ..sim import controllers, sensor
 from ..sim.params import GAIN_FORMS, ModelParams, PIDParams, PlantParams, SimConfig
 from .fields import (Field, check_keys, check_names, check_table, choice, flag, integer, matrix, number,
                      string, vector)
 from .spec import DSCSpec, ESNSpec, Preset, SensorSpec
 
-SPEED_ESTIMATES = ("exact", "difference", "filter", "observer")
+SPEED_ESTIMATES = sensor.SPEED_ESTIMATES
 MAX_STEPS = 1e7  # samples of one run (the recorded trajectory of a longer one would not fit in memory)
 
 RULES: dict = {
@@ -108,17 +109,7 @@ RULES: dict = {
         "rec_tau": number("> 0", "s", funnel=True),
         "aw": number("in [0, 1]", note="saturation compensation: 1 = on, 0 = off (the print)"),
     },
-    SensorSpec: {
-        "encoder_counts_load": integer("in [0, 2147483647]", "counts/rev", note="0 = exact"),
-        "encoder_counts_motor": integer("in [0, 2147483647]", "counts/rev", note="0 = exact"),
-        "noise_load": number(">= 0", "rad"),
-        "noise_motor": number(">= 0", "rad"),
-        "speed": choice(SPEED_ESTIMATES),
-        "speed_tau": number("> 0", "s"),
-        "observer_bw": number("> 0", "rad/s"),
-        "delay": integer("in [0, 10000]", "samples"),
-        "seed": integer("in [0, 4294967295]"),
-    },
+    SensorSpec: sensor.RULES,  # written once, beside the sensor model (sim/sensor.py)
 }
 # fields of ``Preset`` itself that a preset file writes inside a section
 EXTRA = {"sim": {"ramp": number(">= 0", "s", note="0 = raw references")}}
@@ -244,19 +235,14 @@ def _replace(obj, kw: dict):
         dataclasses.replace(obj, **kw)
 
 
-def parse_preset(d: dict, base: Preset | None = None) -> Preset:
-    """A validated preset from a TOML dict; missing keys come from ``base`` (or ``d["base"]``,
-    a built-in name; default: the ``default`` preset)."""
-    from . import presets  # the built-in presets are built from the classes this module reads
-
+def parse_preset(d: dict, base: Preset) -> Preset:
+    """A validated preset from a TOML dict; missing keys come from ``base``. A ``base`` key of
+    ``d`` names the preset the caller resolved into ``base`` (``presets.from_dict`` does that:
+    built-in names and preset files), so only its kind is checked here."""
     check_table("preset", d)
     check_keys("preset", d, (*TOP, *SECTIONS))
     if "base" in d:
-        try:
-            base = presets.get(TOP["base"].check("base", d["base"]))
-        except ValueError as exc:
-            raise ValueError(f"base: {exc}") from None
-    base = base or presets.get("default")
+        TOP["base"].check("base", d["base"])
     kw = {key: TOP[key].check(key, d[key]) for key in ("name", "description") if key in d}
     for section, rules in SECTIONS.items():
         if section not in d:

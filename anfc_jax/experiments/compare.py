@@ -18,9 +18,9 @@ import numpy as np
 
 from .. import __version__
 from ..config import presets
-from . import batch, families, feasibility, plant_draws, stats
+from . import batch, families, feasibility, plant_draws, setup, stats
 from ..sim import controllers
-from ..config import schema
+from ..config.fields import integer, number
 
 CONTROLLERS = controllers.names()
 
@@ -28,6 +28,8 @@ PLANT_COLUMNS = ("J_m", "J_l", "b_m", "b_l", "k", "alpha", "deadzone", "dl_step"
 # u_req: peak torque the rigid-body model needs for the reference on the run's truth plant (N·m)
 META_COLUMNS = ("case", "family", "plant_kind", *PLANT_COLUMNS, "u_req", "u_req_over_umax")
 SUMMARY_KEYS = stats.SUMMARY_KEYS
+# the options of CompareConfig that are not preset fields (config/fields.py rules)
+OPTIONS = {"--n": integer("> 0"), "--seed": integer(">= 0"), "--ramp": number(">= 0", "s", note="0 = raw references")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,46 +69,20 @@ class Resolved:
 
     @property
     def sensor(self):
-        """The ANFC preset's sensor numbers, used by every controller (None when ideal)."""
-        a = self.loaded["anfc"]
-        return None if a.sim.sensor.ideal else a.sensor_params()
+        return setup.shared_sensor(self.loaded["anfc"])
 
 
 def resolve(c: CompareConfig) -> Resolved:
     """Validate everything and load the presets (ValueError with a message on bad input)."""
-    if isinstance(c.n, bool) or not isinstance(c.n, int) or c.n <= 0:
-        raise ValueError(f"--n must be an integer > 0, got {c.n!r}")
+    OPTIONS["--n"].check("--n", c.n)
     families.check_families(c.families)
     plant_draws.check_kinds(c.plants)
     plant_draws.check_variation(c.variation_pct)
-    if isinstance(c.seed, bool) or not isinstance(c.seed, int) or c.seed < 0:
-        raise ValueError(f"--seed must be an integer >= 0, got {c.seed!r}")
-    loaded, sims, horizon = load_presets(c.presets, "--preset-{ctl}", c.horizon, c.transient,
+    OPTIONS["--seed"].check("--seed", c.seed)
+    loaded, sims, horizon = setup.load_presets(c.presets, "--preset-{ctl}", c.horizon, c.transient,
                                          "sim (--horizon/--transient)")
-    ramp = float(loaded["anfc"].ramp if c.ramp is None else c.ramp)
-    if not (np.isfinite(ramp) and ramp >= 0):
-        raise ValueError(f"--ramp must be >= 0 (0 = raw references), got {ramp!r}")
+    ramp = float(loaded["anfc"].ramp) if c.ramp is None else OPTIONS["--ramp"].check("--ramp", c.ramp)
     return Resolved(c, loaded, sims, horizon, ramp)
-
-
-def load_presets(sources, label: str, horizon, transient, where: str):
-    """(presets, SimConfigs, horizon) of the three controllers. All share the ANFC preset's
-    sample time, substeps, horizon and divergence rule; each keeps its own gain form and
-    recovery switch. label names a source in errors ("{ctl}" is replaced)."""
-    loaded = {}
-    for ctl, src in zip(CONTROLLERS, sources):
-        try:
-            loaded[ctl] = presets.load(src)
-        except ValueError as exc:
-            raise ValueError(f"{label.format(ctl=ctl)}: {exc}") from None
-    a = loaded["anfc"]
-    horizon = float(a.sim.horizon if horizon is None else horizon)
-    transient = min(a.sim.transient, horizon / 2) if transient is None else float(transient)
-    base = a.sim.replace(horizon=horizon, transient=transient, record=False)
-    schema.check_section("sim", base, where)
-    sims = {ctl: base.replace(gain_form=loaded[ctl].sim.gain_form, recovery=loaded[ctl].sim.recovery)
-            for ctl in CONTROLLERS}
-    return loaded, sims, horizon
 
 
 def config_dict(r: Resolved) -> dict:
@@ -141,14 +117,14 @@ def case_inputs(r: Resolved, idx):
     return refs, stacked, meta
 
 
-def study(r: Resolved) -> batch.Study:
+def job(r: Resolved) -> batch.Job:
     cached = batch.chunk_cache(lambda idx: case_inputs(r, idx))
 
     def inputs(ctl, idx):
         refs, plants, _ = cached(idx)
         return batch.tile(r.loaded[ctl].params(ctl), len(idx)), plants, refs
 
-    return batch.Study(n_cases=r.cfg.n, controllers=CONTROLLERS, cfgs=r.sims, spec=r.spec,
+    return batch.Job(n_cases=r.cfg.n, controllers=CONTROLLERS, cfgs=r.sims, spec=r.spec,
                        inputs=inputs, meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS,
                        sensor=r.sensor)
 
@@ -164,16 +140,11 @@ TABLE = (("violation_rate_runs", "violation rate (runs)", ".3f"),
          ("saturated_share_mean", "mean saturated share", ".3f"), ("diverged", "diverged", "d"))
 
 
-def fmt(v, spec: str) -> str:
-    """A statistic for a table; None (no run to stand on) as –."""
-    return "–" if v is None else format(v, spec)
-
-
 def markdown_table(summary: dict) -> str:
     """One row per controller; percentiles and means over its non-diverged runs."""
     lines = ["| controller | " + " | ".join(t[1] for t in TABLE) + " |", "|" + "---|" * (len(TABLE) + 1)]
     for ctl, s in summary.items():
-        lines.append(f"| {ctl.upper()} | " + " | ".join(fmt(s[k], f) for k, _, f in TABLE) + " |")
+        lines.append(f"| {ctl.upper()} | " + " | ".join(stats.fmt(s[k], f) for k, _, f in TABLE) + " |")
     return "\n".join(lines)
 
 
@@ -181,7 +152,7 @@ def _rate_table(title: str, table: dict) -> str:
     groups = sorted({g for d in table.values() for g in d})
     lines = [f"| {title} | " + " | ".join(c.upper() for c in table) + " |", "|" + "---|" * (len(table) + 1)]
     for g in groups:
-        lines.append(f"| {g} | " + " | ".join(fmt(table[c].get(g), ".3f") for c in table) + " |")
+        lines.append(f"| {g} | " + " | ".join(stats.fmt(table[c].get(g), ".3f") for c in table) + " |")
     return "\n".join(lines)
 
 
@@ -248,22 +219,22 @@ def _worst_traces(r: Resolved, rows: Sequence[dict], worst_k: int) -> dict:
     return traces
 
 
-def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3, figures: bool = True) -> dict:
-    """summary.{json,csv,md}, breakdown.json and (unless ``figures`` is False) the figures."""
-    from .. import io
-    from . import figures as compare_plots
+def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3, with_figures: bool = True) -> dict:
+    """summary.{json,csv,md}, breakdown.json and (unless ``with_figures`` is False) the figures."""
+    from .. import files
+    from . import figures
 
     summary = stats.summarize_rows(rows, CONTROLLERS)
     by_family = stats.violation_rate_by(rows, CONTROLLERS, "family")
     by_plant = stats.violation_rate_by(rows, CONTROLLERS, "plant_kind")
-    io.write_json(os.path.join(out, "summary.json"), summary)
-    io.write_json(os.path.join(out, "breakdown.json"), {"family": by_family, "plant_kind": by_plant})
-    io.write_text(os.path.join(out, "summary.csv"), batch.rows_to_csv(
+    files.write_json(os.path.join(out, "summary.json"), summary)
+    files.write_json(os.path.join(out, "breakdown.json"), {"family": by_family, "plant_kind": by_plant})
+    files.write_text(os.path.join(out, "summary.csv"), batch.rows_to_csv(
         [{"controller": c, **s} for c, s in summary.items()], ("controller", *SUMMARY_KEYS)))
-    io.write_text(os.path.join(out, "summary.md"), summary_markdown(r, summary, by_family, by_plant, rows))
-    if figures:
-        compare_plots.cdf_figure(rows, CONTROLLERS, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
+    files.write_text(os.path.join(out, "summary.md"), summary_markdown(r, summary, by_family, by_plant, rows))
+    if with_figures:
+        figures.cdf_figure(rows, CONTROLLERS, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
                                  os.path.join(out, "cdf_max_e1.png"), transient=r.sims["anfc"].transient)
-        compare_plots.violation_figure(by_family, by_plant, os.path.join(out, "violation_rate.png"))
-        compare_plots.worst_figure(_worst_traces(r, rows, worst_k), os.path.join(out, "worst_trajectories.png"))
+        figures.violation_figure(by_family, by_plant, os.path.join(out, "violation_rate.png"))
+        figures.worst_figure(_worst_traces(r, rows, worst_k), os.path.join(out, "worst_trajectories.png"))
     return summary
