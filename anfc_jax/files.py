@@ -1,5 +1,5 @@
-"""Crash-safe output and exclusive use of an output folder (``anfc_jax.files``; the old name
-``anfc_jax.io`` shadowed the standard library's ``io`` and stays only as an alias).
+"""Crash-safe output and exclusive use of an output folder (``anfc_jax.files``; its old name,
+``anfc_jax.io``, shadowed the standard library's ``io`` and is gone).
 
 Every file is written to a temporary name in the same folder, flushed and fsync-ed, then
 renamed into place (``os.replace`` is atomic on POSIX), and the folder is fsync-ed so the

@@ -83,11 +83,10 @@ def test_lock_of_another_host_is_never_taken_over(tmp_path):
     assert json.load(open(out / files.LOCK_NAME))["host"] == "elsewhere.invalid"
 
 
-def test_check_out_refuses_a_file_and_the_old_module_name_still_imports(tmp_path):
+def test_check_out_refuses_a_file_and_the_old_module_name_is_gone(tmp_path):
     (tmp_path / "f").write_text("x")
     with pytest.raises(ValueError, match=r"^--out '.*f' exists and is not a directory$"):
         files.check_out(str(tmp_path / "f"))
     assert files.check_out(str(tmp_path / "new")) == str(tmp_path / "new") and not (tmp_path / "new").exists()
-    from anfc_jax import io as old_name  # the alias kept for tuning/ (issue 18)
-
-    assert old_name.write_json is files.write_json and old_name.OutLock is files.OutLock
+    with pytest.raises(ImportError):
+        from anfc_jax import io  # noqa: F401  (shadowed the standard library's io; removed with issue 15)

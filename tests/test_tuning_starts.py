@@ -15,7 +15,7 @@ from anfc_jax.config.builtins import matched_anc
 from anfc_jax.config.spec import DSCSpec
 from anfc_jax.experiments import families
 from anfc_jax.experiments.engine import run_sensors
-from anfc_jax.sim import references, rollout
+from anfc_jax.sim import references, rollout, trees
 from anfc_jax.sim.params import PIDParams
 from tuning import cascade, starts
 from tuning.evaluate import eval_spec
@@ -72,7 +72,7 @@ def test_model_starts_stack_and_are_named():
                 assert jax.tree_util.tree_structure(p) == struct
                 assert [np.shape(x) for x in jax.tree_util.tree_leaves(p)] == shapes
                 assert form == ("derived" if c != "pid" else pre.sim.gain_form)
-            jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *[x[1] for x in cands])
+            trees.stack([x[1] for x in cands])  # one structure: they stack into one batch
     # the widening twin exists exactly where scale 1 is today's cascade
     names = [x[0] for x in starts.model_starts(presets.get("default"), "anfc")]
     assert names[:2] == ["model@1", "model@1/const"]

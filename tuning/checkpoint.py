@@ -17,7 +17,7 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax import io
+from anfc_jax import files
 
 from . import optimize
 from .config import first_difference, lookup
@@ -34,7 +34,7 @@ def save(path: str, fp: dict, engine_state: dict, state: dict) -> None:
     meta = {"fingerprint": fp, "engine": engine_state, **{k: state[k] for k in optimize.META}}
     arrays = optimize.state_to_arrays(state)
     arrays["meta"] = np.array(json.dumps(meta, default=float))
-    io.write_npz(path, **arrays)
+    files.write_npz(path, **arrays)
 
 
 def load(path: str) -> tuple[dict, dict]:
@@ -61,8 +61,7 @@ def load(path: str) -> tuple[dict, dict]:
 
 def check_out(out: str, resume: bool, overwrite: bool) -> None:
     """Refuse an --out that cannot take this job (before anything is written)."""
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out {out!r} exists and is not a directory")
+    files.check_out(out)
     ck = path_in(out)
     if resume and not os.path.exists(ck):
         raise ValueError(f"--resume: no checkpoint in --out {out!r} ({NAME} not found)")

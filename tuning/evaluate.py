@@ -64,7 +64,7 @@ def paper_cases(controller: str, params, sim_cfg, plant, spec: FunnelParams, ram
         res = rollout.rollout(controller, params, plant, references.paper_case(case, ramp=ramp), spec, cfg,
                               sensor=sensor)
         m = score(jax.tree_util.tree_map(lambda x: np.asarray(x)[None], res.metrics), own)
-        m["violation_share_per_surface"] = [float(v) for v in np.asarray(res.metrics["violation_fraction_per_surface"])]
+        m["violation_fraction_per_surface"] = [float(v) for v in np.asarray(res.metrics["violation_fraction_per_surface"])]
         rec = res.record
         out[case] = {"metrics": m, "t": np.asarray(rec.t), "e": np.asarray(rec.e), "F": np.asarray(rec.F),
                      "diverged": bool(res.diverged)}

@@ -19,7 +19,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from anfc_jax import io
+from anfc_jax import files
 from anfc_jax.config import presets
 
 from . import baseline as baseline_mod
@@ -49,7 +49,7 @@ class Job:
              "stopped": (adam_state or {}).get("stopped", ""), "validations": st["validations"],
              "cmaes": st.get("cmaes"), "rollouts": st["rollouts"],
              "wall_s": (adam_state or {}).get("elapsed", 0.0), **(extra or {})}
-        io.write_json(os.path.join(self.out, "history.json"), h)
+        files.write_json(os.path.join(self.out, "history.json"), h)
         return h
 
     def checkpoint(self, adam_state: dict) -> None:
@@ -181,7 +181,7 @@ def tune(c: TuneConfig, out: str, resume: bool = False, overwrite: bool = False,
     """Run (or resume) a tuning job writing into ``out``; returns the history dict."""
     t_wall = time.perf_counter()
     job, restored = open_job(c, out, resume, overwrite, log, progress)
-    with io.OutLock(out, "anfc-tune"):  # one writer per folder (a crashed run's lock is stale)
+    with files.OutLock(out, "anfc-tune"):  # one writer per folder (a crashed run's lock is stale)
         start, adam_state, finished = run_engine(job, restored, stop_after)
         if not finished:
             log(f"stopped after step {adam_state['step']} of {job.engine.adam_config().steps} (--stop-after); "

@@ -7,7 +7,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from anfc_jax import io  # noqa: E402
+from anfc_jax import files  # noqa: E402
 from anfc_jax.sim import controllers  # noqa: E402
 
 from .loss import PARTS  # noqa: E402
@@ -45,7 +45,7 @@ def loss_curve(history: list, validations: list, baseline: dict | None, path: st
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    io.save_figure(fig, path, dpi=110)
+    files.save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -75,10 +75,10 @@ def before_after(before: dict, after: dict, controller: str, path: str, names=("
         ax.axhline(1.0, color="k", lw=1)
         ax.set_ylim(1e-4, 3)
         ma = a["metrics"]
-        ax.set_title(f"{case} after: viol/surface {np.round(ma['violation_share_per_surface'], 4).tolist()}",
+        ax.set_title(f"{case} after: viol/surface {np.round(ma['violation_fraction_per_surface'], 4).tolist()}",
                      fontsize=9)
         ax.set_xlabel("t (s)")
         ax.legend(fontsize=7, loc="lower right", ncol=2)
     fig.tight_layout()
-    io.save_figure(fig, path, dpi=100)
+    files.save_figure(fig, path, dpi=100)
     plt.close(fig)

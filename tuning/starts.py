@@ -76,7 +76,7 @@ class Servo(NamedTuple):
 class Sensing(NamedTuple):
     """The parts of the sensor a linear loop can model: speed estimate and delay."""
 
-    speed: str  # sensor.SPEED_KINDS
+    speed: str  # sensor.SPEED_ESTIMATES
     speed_tau: float  # s, "filter" time constant
     observer_bw: float  # rad/s, "observer" bandwidth
     delay: int  # samples of computation delay

@@ -18,7 +18,7 @@ import math
 import os
 from typing import Callable, Optional
 
-from anfc_jax import io
+from anfc_jax import files
 from anfc_jax.config import presets
 from anfc_jax.config.fields import integer, number
 from anfc_jax.experiments import plant_draws
@@ -118,10 +118,9 @@ def config_record(c: StudyConfig, pre, ho) -> dict:
 
 def _check_dir(out: str, record: dict, resume: bool) -> None:
     """A fresh study needs an empty (or new) folder; a resumed one the same configuration."""
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out {out!r} exists and is not a directory")
+    files.check_out(out)
     path = os.path.join(out, CONFIG)
-    has = os.path.isdir(out) and bool(set(os.listdir(out)) - {io.LOCK_NAME})
+    has = os.path.isdir(out) and bool(set(os.listdir(out)) - {files.LOCK_NAME})
     if not resume:
         if has:
             raise ValueError(f"--out {out!r} already holds results; pass --resume to continue them or "
@@ -146,7 +145,7 @@ def _remove_fresh(out: str, created: bool) -> None:
     shutil.rmtree(os.path.join(out, "tune"), ignore_errors=True)
     if os.path.exists(os.path.join(out, CONFIG)):
         os.remove(os.path.join(out, CONFIG))
-    if created and not set(os.listdir(out)) - {io.LOCK_NAME}:
+    if created and not set(os.listdir(out)) - {files.LOCK_NAME}:
         shutil.rmtree(out, ignore_errors=True)
 
 
@@ -166,14 +165,14 @@ def run(c: StudyConfig, out: str, resume: bool = False, chunk: Optional[int] = N
     fresh = not os.path.exists(os.path.join(out, CONFIG))
     created = not os.path.exists(out)
     os.makedirs(out, exist_ok=True)
-    with io.OutLock(out, "anfc study"):  # one writer per folder (a crashed run's lock is stale)
+    with files.OutLock(out, "anfc study"):  # one writer per folder (a crashed run's lock is stale)
         return _run_locked(c, out, pre, budget, ho, record, fresh, created, resume, chunk, progress, figures,
                            log, hook)
 
 
 def _run_locked(c, out, pre, budget, ho, record, fresh, created, resume, chunk, progress, figures, log, hook):
     if fresh:
-        io.write_json(os.path.join(out, CONFIG), record)
+        files.write_json(os.path.join(out, CONFIG), record)
     ts = tune_settings(c, budget, ho)
     ctls = controllers.names()
     try:  # every controller's start and measured costs first: a budget too small stops here

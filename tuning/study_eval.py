@@ -41,7 +41,7 @@ def loop_config(preset, sim):
     """The SimConfig of every closed loop the study runs, training and held-out alike.
 
     The sensor's structure is already in ``sim.sensor`` (derived from the preset's [sensor]
-    table); its numbers travel as a pytree (``make_study`` here, ``study_tune`` via the engine).
+    table); its numbers travel as a pytree (``make_job`` here, ``study_tune`` via the engine).
     """
     return sim.replace(sensor=preset.sim.sensor)
 
@@ -63,7 +63,7 @@ def cases(base, ho: HeldOut, idx):
     return refs, plant_draws.stack(plants), meta
 
 
-def make_study(base, tuned: dict, ho: HeldOut) -> batch.Study:
+def make_job(base, tuned: dict, ho: HeldOut) -> batch.Job:
     """The batch-engine study of the tuned presets (violations against the study's F1)."""
     sims = sim_configs(base, tuned, ho)
     cached = batch.chunk_cache(lambda idx: cases(base, ho, idx))
@@ -75,7 +75,7 @@ def make_study(base, tuned: dict, ho: HeldOut) -> batch.Study:
     own = [c for c in tuned if controllers.get(c).own_funnel]
     spec = tuned[own[0]].spec if own else base.spec  # F1 of the base (untouched); ANFC's tuned F2..F4
     sensor = None if base.sim.sensor.ideal else base.sensor_params()  # the same sensor for every controller
-    return batch.Study(n_cases=ho.n, controllers=tuple(tuned), cfgs=sims, spec=spec, inputs=inputs,
+    return batch.Job(n_cases=ho.n, controllers=tuple(tuned), cfgs=sims, spec=spec, inputs=inputs,
                        meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS, sensor=sensor)
 
 
@@ -91,7 +91,7 @@ def run(base, tuned: dict, ho: HeldOut, out: str, dtype: str, chunk, resume: boo
     """Run (or continue) the held-out chunks; return the rows of DIR/heldout/runs.csv."""
     d = os.path.join(out, "heldout")
     ch = batch.prepare(d, "study-heldout", config_dict(base, tuned, ho, dtype), chunk, ho.n, resume)
-    return batch.run_study(make_study(base, tuned, ho), d, ch, progress=progress, log=log)
+    return batch.run_job(make_job(base, tuned, ho), d, ch, progress=progress, log=log)
 
 
 # ------------------------------------------------------------------------------ statistics

@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-from anfc_jax import io
+from anfc_jax import files
 
 from . import paired
 from .study_eval import HELDOUT_KEYS
@@ -98,7 +98,7 @@ def pareto_figure(rows, controllers, path: str):
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -112,11 +112,11 @@ def write_all(out: str, info: dict, controllers, results: dict, rows, spec, tran
     heldout = {c: heldout_summary(rows, c) for c in controllers}
     table, used = paired.paired_table(rows, controllers)
     doc = study_json(controllers, results, heldout, table)
-    io.write_json(os.path.join(out, "details.json"), {"info": info, "tuning": results, "paired_cases_used": used})
-    io.write_text(os.path.join(out, "summary.md"), summary_markdown(info, controllers, results, heldout, table, used))
+    files.write_json(os.path.join(out, "details.json"), {"info": info, "tuning": results, "paired_cases_used": used})
+    files.write_text(os.path.join(out, "summary.md"), summary_markdown(info, controllers, results, heldout, table, used))
     if figures:
         pareto_figure(rows, controllers, os.path.join(out, "pareto.png"))
         cfig.cdf_figure(rows, controllers, float(np.asarray(spec.phiinf)[0]), float(np.asarray(spec.phi0)[0]),
                         os.path.join(out, "cdf_max_e1.png"), transient=transient)
-    io.write_json(os.path.join(out, "study.json"), doc)  # last: its presence marks a finished study
+    files.write_json(os.path.join(out, "study.json"), doc)  # last: its presence marks a finished study
     return doc

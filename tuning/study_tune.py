@@ -27,8 +27,9 @@ from typing import Callable
 
 import numpy as np
 
-from anfc_jax import io
+from anfc_jax import files
 from anfc_jax.config import presets
+from anfc_jax.experiments import stats
 from anfc_jax.sim import controllers
 
 from . import checkpoint, evaluate, optimize, select, study_budget
@@ -79,8 +80,9 @@ def settings(ctl: str, preset, ts: TuneSettings, adam_steps: int = 1, generation
 
 
 def _load_json(path):
+    """A record this study wrote (a resumed one), retired metric names read under today's (one message)."""
     with open(path) as fh:
-        return json.load(fh)
+        return stats.upgrade_names(json.load(fh), path)
 
 
 def _dir(out, ctl):
@@ -109,7 +111,7 @@ def prepare_controller(ctl: str, preset, ts: TuneSettings, out: str, hook: Calla
     os.makedirs(d, exist_ok=True)
     state = optimize.init_state(np.asarray(start.u0), settings(ctl, preset, ts, plan["adam_steps"]).adam)
     checkpoint.save(checkpoint.path_in(d), {"controller": ctl}, eng.state, state)
-    io.write_json(cost_path, cost)
+    files.write_json(cost_path, cost)
     hook(f"{ctl}:measured")
     return cost
 
@@ -153,7 +155,7 @@ def tune_controller(ctl: str, preset, ts: TuneSettings, out: str, hook: Callable
               "optimizer": res["where"].split(":")[0], "line": res["line"], "validation": res["summary"],
               "verdict": res["verdict"], "tuned": s.space.describe(np.asarray(res["u"], float)),
               "budget_used": budget_used(ts, cost, eng, adam_state)}
-    io.write_json(res_path, result)
+    files.write_json(res_path, result)
     hook(f"{ctl}:done")
     return result
 

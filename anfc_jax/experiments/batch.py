@@ -63,6 +63,3 @@ def run_job(job: Job, out: str, chunk: int, progress: bool = True,
         return []  # other processes of a multi-host run only compute their shards
     return storage.merge(out, job.controllers, columns, n_chunks)
 
-
-# the names before issue 18, kept for tuning/study_eval.py until it uses Job and run_job
-Study, run_study = Job, run_job
