@@ -136,8 +136,9 @@ def test_starts_read_only_model_umax_h_sensor_and_f1(name):
 def test_model_shaft_damping_enters_the_pid_check():
     """c_s (getattr(model, "c_s", 0)) damps the resonance the PID check sees."""
     sv = starts.servo_of(presets.get("soft"))
-    assert sv.c_s == 0.0
-    z0 = starts.resonance_damping(sv)
+    assert sv.c_s == presets.get("soft").model.c_s > 0  # read from [model]
+    z0 = starts.resonance_damping(sv._replace(c_s=0.0))
+    assert starts.resonance_damping(sv) > z0
     assert starts.resonance_damping(sv._replace(c_s=2.0)) > 2 * z0
 
 
