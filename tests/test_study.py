@@ -165,6 +165,7 @@ def quick(tmp_path_factory):
         return out, json.load(fh)
 
 
+@pytest.mark.slow
 def test_study_json_has_exactly_the_interface_shape(quick):
     """The interface scripts rely on, and what it points to: every tuned preset loads, keeps the
     base's F1 (the specification) and says how it was tuned."""
@@ -197,6 +198,7 @@ def _rows(out):
     return batch.read_csv(os.path.join(out, "heldout", "runs.csv"))
 
 
+@pytest.mark.slow
 def test_heldout_and_paired_numbers_from_runs_csv(quick):
     out, doc = quick
     rows = _rows(out)
@@ -227,6 +229,7 @@ def test_heldout_and_paired_numbers_from_runs_csv(quick):
     assert s["win_rate"] == pytest.approx(np.mean(wins))
 
 
+@pytest.mark.slow
 def test_heldout_uses_the_written_tuned_presets(quick):
     """Case 3 of the held-out set, re-run from tuned_<ctl>.toml outside the study (alone in its
     chunk, padded differently), gives its row of runs.csv: the engine ran what the files say.
@@ -258,6 +261,7 @@ def test_heldout_uses_the_written_tuned_presets(quick):
             assert float(r["rms_e1"]) == pytest.approx(rows[(ctl, 3)]["rms_e1"], rel=1e-9)
 
 
+@pytest.mark.slow
 def test_budget_accounting_in_the_study(quick):
     """Every controller spent at most the same budget; the parts add up; the steps and generations
     charged are the ones that ran (Adam's history in its checkpoint, CMA-ES's record)."""
@@ -298,6 +302,7 @@ def _numbers(doc):
     return d
 
 
+@pytest.mark.slow
 def test_resume_after_interruption_gives_the_same_numbers(quick, tmp_path):
     out_a, doc_a = quick
     ratios = ",".join(f"{c}={d['budget_used']['grad_cost_ratio']!r}" for c, d in doc_a["controllers"].items())
@@ -341,6 +346,7 @@ def test_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, extra, msg)
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_resume_refuses_another_configuration(quick, tmp_path, capsys):
     out_a, _ = quick
     out = tmp_path / "copy"

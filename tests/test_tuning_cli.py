@@ -59,6 +59,7 @@ def _assert_same_run(a, b):
     assert open(os.path.join(a, "tuned.toml")).read() == open(os.path.join(b, "tuned.toml")).read()
 
 
+@pytest.mark.slow
 def test_outputs_of_a_run(ref_run):
     h = _history(ref_run)
     assert len(h["steps"]) == 8 and h["rollouts"]["adam"] == 8 * 3
@@ -83,6 +84,7 @@ def test_outputs_of_a_run(ref_run):
     assert h["start"]["effort_basis"].startswith("1.4 x the preset")
 
 
+@pytest.mark.slow
 def test_the_written_preset_scores_what_history_says(ref_run):
     """tuned.toml, read back and validated again, gives the selected point's validation record."""
     h = _history(ref_run)
@@ -102,6 +104,7 @@ def cli_config(argv) -> config.TuneConfig:
     return config.TuneConfig(figures=not args.no_figures, **{k: v for k, v in vars(args).items() if k not in skip})
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(ref_run, tmp_path):
     b = str(tmp_path / "b")
     assert cli.main(SMALL + ["--out", b, "--stop-after", "4", "--no-figures"]) == 0
@@ -191,6 +194,7 @@ def _other_config(src, dst):
     _rewritten(src, dst, lambda arrays, meta: meta["fingerprint"].update(seed=5))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("make,msg", [
     (_truncated, "is not a readable .npz file (truncated or another format)"),
     (_foreign, "is not an anfc-tune checkpoint: it has no 'meta' entry"),
@@ -212,6 +216,7 @@ def test_bad_checkpoint_exit_2_one_line_nothing_changed(ref_run, tmp_path, capsy
     assert _snapshot(out) == before
 
 
+@pytest.mark.slow
 def test_cmaes_optimizer_never_ends_above_its_start(tmp_path):
     out = str(tmp_path / "cm")
     assert cli.main(SMALL + ["--out", out, "--optimizer", "cmaes", "--no-figures"]) == 0  # 8 steps = 2 gens of 4
@@ -224,6 +229,7 @@ def test_cmaes_optimizer_never_ends_above_its_start(tmp_path):
     assert h["result"]["where"] in wheres
 
 
+@pytest.mark.slow
 def test_baseline_spends_the_rollouts_of_the_local_stage(ref_run):
     h = _history(ref_run)
     b = h["baseline"]
@@ -236,6 +242,7 @@ def test_baseline_spends_the_rollouts_of_the_local_stage(ref_run):
     assert optimize.cmaes_generations(7, POPSIZE) == 1  # the rule rounds down (7 steps -> 1 generation of 4)
 
 
+@pytest.mark.slow
 def test_tighten_stops_at_the_first_level_above_one_percent(ref_run):
     t = _history(ref_run)["tighten"]
     levels = t["levels"]

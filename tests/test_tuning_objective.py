@@ -157,6 +157,7 @@ def test_nothing_counts_after_divergence():
 
 # ------------------------------------------------------------------ loss vs record, gradients
 
+@pytest.mark.slow
 def test_online_loss_matches_the_rollout_record():
     s, eng, obj, u = _job()
     cases = eng.train_batch(0)
@@ -224,6 +225,7 @@ def test_gradient_matches_central_finite_differences():
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_two_level_checkpointing_gives_the_same_gradient():
     s, eng, obj, u = _job()
     cases = eng.train_batch(0)
@@ -235,6 +237,7 @@ def test_two_level_checkpointing_gives_the_same_gradient():
     np.testing.assert_allclose(np.asarray(g2), np.asarray(g), rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_diverging_start_gives_finite_loss_and_gradient():
     """The paper preset diverges within ~0.1 s: loss and gradient stay finite, every run costs
     more than the cap."""
