@@ -25,6 +25,7 @@ def _records(capsys, cfg):
     return [json.loads(line[7:]) for line in out.splitlines() if line.startswith("RECORD ")]
 
 
+@pytest.mark.slow
 def test_worker_times_the_tuning_loss_and_emits_both_records(capsys):
     recs = _records(capsys, {"T": 50, "batch": 2, "repeats": 1, "controller": "pid"})
     assert [r["kind"] for r in recs] == ["forward", "value_and_grad"]
@@ -60,6 +61,7 @@ def test_worker_times_the_tuning_loss_and_emits_both_records(capsys):
     assert len(row) == 1 and f"{vg['grad_over_forward']:.2f}" in row[0]
 
 
+@pytest.mark.slow
 def test_objective_of_the_benchmark_is_the_cli_job():
     """build() makes the ANFC Objective anfc-tune makes: default parameter space, segment and
     truncate, the same static program, batch and start point."""

@@ -67,6 +67,7 @@ def test_summary_counts_diverged_runs_as_outside_f1():
 
 # ------------------------------------------------------------------ the validation gate
 
+@pytest.mark.slow
 def test_the_returned_point_is_the_best_validated_one(monkeypatch):
     """Validation that punishes every move away from the start: Adam lowers its training loss,
     but the start must come back (a tuner that returns its last or its best-trained iterate fails)."""
@@ -92,6 +93,7 @@ def test_the_returned_point_is_the_best_validated_one(monkeypatch):
                for v in eng.state["validations"][1:])
 
 
+@pytest.mark.slow
 def test_never_worse_than_a_start_that_is_already_the_optimum():
     """Steps far too long (lr = 3 log-units): every iterate validates worse; the start comes back."""
     s, eng = _engine(steps=4, lr=3.0)
@@ -122,6 +124,7 @@ def test_the_selection_takes_a_better_validated_iterate():
 
 # ------------------------------------------------------------------ a diverging start
 
+@pytest.mark.slow
 def test_a_diverging_start_runs_the_global_stage():
     s, eng = _engine(preset="paper", global_generations=2, popsize=4)
     start = eng.prepare()
@@ -141,6 +144,7 @@ def test_a_diverging_start_runs_the_global_stage():
     assert math.isfinite(eng2.state["start"]["effort_budget"])
 
 
+@pytest.mark.slow
 def test_a_servo_unlike_the_paper_starts_from_its_model():
     """On the light servo the default preset's PID (tuned for the paper's servo, 30 N·m) saturates
     or diverges; the model-based starts compete on validation and one of them is the start."""

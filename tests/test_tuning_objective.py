@@ -209,6 +209,7 @@ def test_evaluate_reports_the_rollout_metrics():
     np.testing.assert_allclose(runs["tv_u"], m["tv_u"], rtol=1e-9)  # value of r + (|x| − r)
 
 
+@pytest.mark.slow
 def test_gradient_matches_central_finite_differences():
     s, eng, obj, u = _job()
     cases = eng.train_batch(0)
@@ -271,6 +272,7 @@ def test_cmaes_runner_minimises_treats_nan_as_bad_and_validates():
     assert [optimize.cmaes_generations(n, 16) for n in (150, 16, 15, 1)] == [9, 1, 1, 1]
 
 
+@pytest.mark.slow
 def test_adam_uses_the_step_batch_validates_and_stops_on_patience():
     s, eng, obj, u = _job()
     steps_seen, vals = [], []
@@ -288,6 +290,7 @@ def test_adam_uses_the_step_batch_validates_and_stops_on_patience():
     assert losses[-1] < losses[0]  # it descends on the (fixed) batch
 
 
+@pytest.mark.slow
 def test_adam_backs_off_to_the_best_point_with_half_the_step():
     s, eng, obj, u = _job()
     cases = eng.train_batch(0)
