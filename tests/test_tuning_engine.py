@@ -119,7 +119,7 @@ def test_the_selection_takes_a_better_validated_iterate():
     assert res["where"] == best["where"] != "start:preset"  # this job does improve on validation
     assert res["summary"]["loss"] < vals[0]["summary"]["loss"]
     assert eng.state["rollouts"]["adam"] == 6 * 4  # one minibatch of 4 cases per step
-    assert eng.state["rollouts"]["validation"] == pytest.approx((2 + 1 + 3) * 4 * 2.0 / 1.0)  # given ×2, start, 3 Adam
+    assert eng.state["rollouts"]["validation"] == pytest.approx((2 + 3) * 4 * 2.0 / 1.0)  # given ×2 (the start reuses it), 3 Adam
 
 
 # ------------------------------------------------------------------ a diverging start

@@ -178,6 +178,10 @@ class Engine:
         given_rec = self.validate(obj_given, u_given, "given", keep=False)
         records, found, notes = {}, {}, {}
         for name, params, gf in self.candidates():
+            if name == "preset" and space_given is s.space:  # the same objective, point and cases:
+                records[name] = given_rec | {"where": "start:preset"}  # its record, not a second run
+                found[name] = (params, gf, u_given)
+                continue
             try:
                 u = s.space.encode(params)
             except ValueError as exc:
