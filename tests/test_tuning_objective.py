@@ -318,8 +318,10 @@ def test_adam_backs_off_to_the_best_point_with_half_the_step():
 def test_a_bounded_batch_is_never_counted_as_diverged_once_compiled():
     """Regression: 1 − n_live/n, once compiled inside the vmapped value_and_grad, came out 1e-16
     instead of 0 for the light servo's 6000-sample runs, and every bounded batch then cost the
-    cap (100). Divergence is decided on the sample counts."""
-    c = config.TuneConfig(preset="light", controller="anfc", init="model", val_n=1, val_horizon=0.5)
+    cap (100). Divergence is decided on the sample counts. A batch of 2 (not the default 16): the
+    runs keep their 6000 samples, and with the old 1 − n_live/n this test fails as well (checked
+    by restoring that line)."""
+    c = config.TuneConfig(preset="light", controller="anfc", init="model", batch=2, val_n=1, val_horizon=0.5)
     s = config.validate(c)
     eng = Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
     name, p, gf = eng.candidates()[0]
