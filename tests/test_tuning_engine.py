@@ -108,18 +108,21 @@ def test_never_worse_than_a_start_that_is_already_the_optimum():
 
 @pytest.mark.slow
 def test_the_selection_takes_a_better_validated_iterate():
-    """A real job long enough to improve (1 s of training, 2 s of validation): the returned point
-    is the best validated iterate, not the start."""
-    s, eng = _engine(steps=6, lr=0.05, horizon=1.0, batch=4, val_n=4, val_horizon=2.0)
+    """A real job that improves, on the file's one job shape (the programs the other tests
+    compiled): every Adam iterate but adam:4 validates better than the start, adam:2 best
+    (measured: 0.383 at the start, 0.226, 3.57, 0.338), so the returned point is the best
+    validated iterate, neither the start nor the last."""
+    s, eng = _engine(steps=6, lr=0.1)
     start = eng.prepare()
     eng.adam(start, None)
     res = eng.result()
     vals = eng.state["validations"]
     best = min(vals, key=lambda v: tuple(v["key"]))
     assert res["where"] == best["where"] != "start:preset"  # this job does improve on validation
+    assert best["where"] != vals[-1]["where"]  # and its best is not its last iterate
     assert res["summary"]["loss"] < vals[0]["summary"]["loss"]
-    assert eng.state["rollouts"]["adam"] == 6 * 4  # one minibatch of 4 cases per step
-    assert eng.state["rollouts"]["validation"] == pytest.approx((2 + 3) * 4 * 2.0 / 1.0)  # given ×2 (the start reuses it), 3 Adam
+    assert eng.state["rollouts"]["adam"] == 6 * 3  # one minibatch of 3 cases per step
+    assert eng.state["rollouts"]["validation"] == pytest.approx((2 + 3) * 3 * 0.5 / 0.3)  # given ×2 (the start reuses it), 3 Adam
 
 
 # ------------------------------------------------------------------ a diverging start
