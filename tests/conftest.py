@@ -7,9 +7,11 @@
   their assertion needs another horizon: runs of one controller with the same config and
   reference shapes share one compiled program for the whole session (a new horizon, transient
   or structure is a new compilation, a few seconds each on a 2-core machine);
-- ``subprocess_env``: the environment of every test's subprocesses, with one persistent
-  compilation cache for the whole session (and every pytest-xdist worker), so a program that
-  one subprocess compiled is loaded, not compiled, by the next.
+- one persistent compilation cache for the whole session: the test processes (every
+  pytest-xdist worker) write the programs that take a second or more to compile into it, and
+  ``subprocess_env``, the environment of every test's subprocesses, points them to it, so a
+  program that one process compiled is loaded, not compiled, by the next (a subprocess that
+  repeats an in-process run, a worker that meets another worker's tuning job).
 """
 import os
 
@@ -35,14 +37,25 @@ def loop_cfg(default):
     return default.sim.replace(horizon=LOOP_HORIZON)
 
 
-@pytest.fixture(scope="session")
-def jax_cache_dir(tmp_path_factory) -> str:
+def _cache_dir(tmp_path_factory) -> str:
     """One compilation-cache folder per session, shared by the xdist workers (their temporary
     folders are siblings) and by the subprocesses of every test module."""
     base = tmp_path_factory.getbasetemp()
     folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "jaxcache"
     folder.mkdir(exist_ok=True)
     return str(folder)
+
+
+@pytest.hookimpl(trylast=True)  # after the tmp_path plugin has set up the session's folders
+def pytest_configure(config):
+    """The test process itself uses the session's cache (before any test compiles): jax's defaults
+    (programs of >= 1 s compile time) are written, and loaded by the other workers and subprocesses."""
+    jax.config.update("jax_compilation_cache_dir", _cache_dir(config._tmp_path_factory))
+
+
+@pytest.fixture(scope="session")
+def jax_cache_dir(tmp_path_factory) -> str:
+    return _cache_dir(tmp_path_factory)
 
 
 @pytest.fixture(scope="session")

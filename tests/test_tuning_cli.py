@@ -142,10 +142,11 @@ sys.exit(cli.main(argv))
 
 
 @pytest.mark.slow
-def test_resume_after_sigkill_is_bit_identical(ref_run, tmp_path):
+def test_resume_after_sigkill_is_bit_identical(ref_run, tmp_path, subprocess_env):
     out, marker = str(tmp_path / "killed"), str(tmp_path / "marker")
+    # subprocess_env: the session's compilation cache, so it loads ref_run's programs
     proc = subprocess.Popen([sys.executable, "-c", KILLED, marker] + SMALL + ["--out", out, "--no-figures"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=subprocess_env)
     try:
         t_end = time.monotonic() + 600
         while not os.path.exists(marker):
