@@ -22,6 +22,20 @@ jax.config.update("jax_enable_x64", True)
 
 LOOP_HORIZON = 3.0  # s: the closed-loop tests' horizon (the default transient, 2 s, lies inside it)
 
+# The files that take longest in the full suite, longest first (per-file sums of --durations on
+# the 2-core machine). With --dist loadfile a worker runs a whole file, so the long files start
+# first and the many short ones fill in after them; pyproject's addopts has
+# --no-loadscope-reorder (xdist would otherwise order the files by their number of tests and
+# start the long, few-test files last). Other files keep their order, after these.
+LONGEST_FIRST = ("test_multiprocess.py", "test_tuning_objective.py", "test_study.py", "test_tuning_starts.py",
+                 "test_core.py", "test_tuning_cli.py", "test_benchmarks.py", "test_compare.py", "test_sensor.py",
+                 "test_tuning_engine.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's order is kept
+
 
 @pytest.fixture(scope="session")
 def default():
