@@ -150,7 +150,10 @@ def test_measure_ratio_with_a_fake_clock(monkeypatch):
 
 # ------------------------------------------------------------------------------ one quick study
 
-N, CHUNK = 24, 8
+# two chunks of 20: each holds one block of every (family, plant kind) pair, so both chunks have
+# one static structure and share one compiled held-out program per controller (24 cases in
+# chunks of 8 had three structures, three programs per controller)
+N, CHUNK = 40, 20
 
 
 def _argv(out, *extra):
