@@ -146,6 +146,10 @@ def cmd_simulate(args) -> int:
 
     cliutil.enable_x64(args.dtype)
     preset, spec = _load_config(args)
+    if args.torque_file is not None:
+        from ..ident.cli import simulate_torque_file
+
+        return simulate_torque_file(preset, args.torque_file, args.out)
     controller, ref = spec.controller, spec.ref(preset.ramp)
     out = cliutil.prepare_out(args.out)
     res = _run_one(preset, controller, ref, None if spec.x0 is None else np.asarray(spec.x0, float))
@@ -197,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(controller, case or reference, x0)")
     p.add_argument("--controller", default=None, choices=controllers.names())
     p.add_argument("--case", default=None, choices=PAPER_CASES)
+    p.add_argument("--torque-file", default=None, help="open loop: play the torque commands of a CSV/NPZ "
+                   "(columns t, u; e.g. from anfc excite) through the preset's actuator, plant and sensors and "
+                   "write recording.csv (t, u, theta_m, theta_l, omega_m, omega_l) for anfc identify")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("presets", help="list presets; 'presets show NAME' prints one as TOML")
@@ -205,8 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_presets)
 
     from . import batch  # anfc compare / anfc sweep
+    from ..ident import cli as ident_cli  # anfc excite / anfc identify
 
     batch.register(sub)
+    ident_cli.register(sub)
     for ep in _plugins():  # sub-commands of packages built on top (e.g. ``anfc study`` from tuning)
         try:
             register = ep.load()

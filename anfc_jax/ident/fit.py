@@ -39,7 +39,8 @@ STAGES = ("adam", "lm", "lbfgs")
 FLAG_REL_SE = 0.10  # a parameter whose relative standard error exceeds this is flagged
 SEGMENT_PERIODS = 12  # default segment: this many periods of the model's resonance ...
 SEGMENT_MAX = 0.25  # s, ... at most this long
-BOUND_TANH = 0.95  # |tanh(θ/B)| above this: the parameter sits at its box bound (flagged)
+BOUND_TANH = 0.95
+MAX_STEP = 1.0  # largest change of a log parameter in one LM iteration  # |tanh(θ/B)| above this: the parameter sits at its box bound (flagged)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,18 +185,15 @@ class Eval:
         if plant is None:
             self._res = gn._residual_fn(setup)
             self._args = lambda: (self.g,)
-            self._jvp = lambda D, seg, sc, j: gn._jvp_d(setup)(self.g, D, seg, sc, pb.sp, j)
+            self._jvp = lambda D, seg, sc: gn._jvp_d(setup)(self.g, D, seg, sc, pb.sp)
         else:
             self._res = _jit(setup, "res_pl", lambda pl, off, D, seg, sc, sp: model.residuals_of(
                 setup, pl, off, D, seg, sc, sp)[0])
             self._args = lambda: (self.plant, self.offset)
 
-            def jv(D, seg, sc, j):
-                f = _jit(setup, "jvp_pl", lambda pl, off, D, seg, sc, sp, j: jax.jvp(
-                    lambda d: model.residuals_of(setup, pl, off, d, seg, sc, sp)[0], (D,),
-                    (jnp.zeros_like(D).at[:, j].set(1.0),))[1], static=(6,))
-                return f(self.plant, self.offset, D, seg, sc, pb.sp, j)
-            self._jvp = jv
+            f = _jit(setup, "jvp_pl", lambda pl, off, D, seg, sc, sp: gn.jvp_states(
+                lambda d: model.residuals_of(setup, pl, off, d, seg, sc, sp)[0], D))
+            self._jvp = lambda D, seg, sc: f(self.plant, self.offset, D, seg, sc, pb.sp)
 
     def res(self, D, seg, sc=None):
         return self._res(*self._args(), D, seg, self.pb.sc if sc is None else sc, self.pb.sp)
@@ -212,15 +210,21 @@ class Eval:
     def _normal_d(self, D, seg, sc=None):
         r = self.res(D, seg, sc)
         S, L, C = r.shape
-        B = jnp.stack([self._jvp(D, seg, self.pb.sc if sc is None else sc, j) for j in range(4)],
-                      axis=-1).reshape(S, L * C, 4)
+        B = jnp.moveaxis(self._jvp(D, seg, self.pb.sc if sc is None else sc), 0, -1).reshape(S, L * C, 4)
         return _state_normal(B, r.reshape(S, L * C))
 
-    def solve_states(self, D, seg, sc=None, iters: int = 3, lam0: float = 1e-4):
+    def solve_states(self, D, seg, sc=None, iters: int = 3, lam0: float = 1e-4, grow: bool = False):
         """D minimising the loss of this model at fixed parameters: Levenberg-Marquardt on every
         segment's own 4×4 problem, each segment with its own damping, a step kept only where it
         lowers that segment's loss. Friction (tanh(ω/ω_c)) and backlash make these small problems
-        nonlinear enough that plain Gauss-Newton steps can overshoot."""
+        nonlinear enough that plain Gauss-Newton steps can overshoot, and a lightly damped resonance
+        makes them non-convex over many periods: ``grow`` solves on the first L/8, L/4, L/2 samples
+        first (each horizon starting where the shorter one ended), then on all L."""
+        if grow and seg.full:
+            L = seg.U.shape[1]
+            for n in (L // 8, L // 4, L // 2):
+                if n >= 8:
+                    D = self.solve_states(D, seg.with_horizon(n), sc, iters, lam0)
         c = self.seg_costs(D, seg, sc)
         lam = np.full(c.shape, lam0)
         for _ in range(iters):
@@ -312,16 +316,45 @@ def adam_stage(pb: Problem, g, D, opt: FitOptions, log):
 
 
 def lm_stage(pb: Problem, g, D, opt: FitOptions, log, lam: float = 1e-3):
-    c = cost(pb, g, D)
-    bar = _bar(opt.lm_iters, "identify: lm", opt.progress)
-    step = jax.jit(gn.lm_step)
+    """Levenberg-Marquardt on (g, D) over a growing horizon: the segments' first L/8, L/4, L/2
+    samples, then all L (each horizon's states first extended from the previous one). A short
+    horizon makes the problem nearly one of matching accelerations, with few local minima; the
+    full horizon then adds the slow dynamics (measured on ``light`` from a guess off by 1.5–2.5×:
+    the full horizon alone ended with b_l on its bound and k 16 % off, the growing one recovered
+    every parameter)."""
+    L = pb.train.U.shape[1]
+    horizons = [n for n in (L // 8, L // 4, L // 2) if n >= 8] + [L]
+    total = 0
+    for n in horizons:
+        seg = pb.train.with_horizon(n)
+        if n > horizons[0]:
+            D = Eval(pb, g).solve_states(D, seg, iters=8)
+        g, D, it, c, lam = _lm(pb, g, D, seg, opt.lm_iters, 1e-7 if n == L else 1e-4, lam, opt.progress, n)
+        log(f"lm: horizon {n} samples: {it} iterations, cost {c:.6g}, λ {lam:.2g}")
+        total += it
+    log(f"lm: {total} iterations over horizons {horizons} samples, cost {c:.6g}")
+    return g, D
+
+
+def _lm(pb: Problem, g, D, seg, iters: int, tol: float, lam: float, progress: bool, n: int):
+    ev = Eval(pb, g)
+    c = ev.cost(D, seg)
+    bar = _bar(iters, f"identify: lm, horizon {n}", progress)
+    step = _jit(None, "lm_step", gn.lm_step)
     it = 0
-    for it in range(opt.lm_iters):
-        ne = gn.normal_equations(pb.setup, g, D, pb.train, pb.sc, pb.sp)
+    for it in range(1, iters + 1):
+        ne = gn.normal_equations(pb.setup, g, D, seg, pb.sc, pb.sp)
         accepted = False
+        c_new = c
         for _ in range(12):
             dg, dD = step(ne, lam)
-            c_new = cost(pb, g + dg, D + dD)
+            # trust region: at most a factor e per iteration on any parameter (a long step can throw a
+            # parameter onto its bound, where dp/dθ ≈ 0 and it stays)
+            big = float(jnp.max(jnp.abs(dg[:-1])))
+            if big > MAX_STEP:
+                dg, dD = dg * (MAX_STEP / big), dD * (MAX_STEP / big)
+            ev.g = g + dg
+            c_new = ev.cost(D + dD, seg)
             if c_new < c:
                 accepted = True
                 break
@@ -334,12 +367,11 @@ def lm_stage(pb: Problem, g, D, opt: FitOptions, log, lam: float = 1e-3):
         rel = (c - c_new) / max(c, 1e-300)
         g, D, c = g + dg, D + dD, c_new
         lam = max(lam / 3.0, 1e-9)
-        if rel < 1e-7:
+        if rel < tol:
             break
     if bar:
         bar.close()
-    log(f"lm: {it + 1} iterations, cost {c:.6g}")
-    return g, D
+    return g, D, it, c, lam
 
 
 def lbfgs_stage(pb: Problem, g, D, opt: FitOptions, log):
@@ -445,19 +477,17 @@ def heldout(ev: Eval, seg=None) -> dict:
     the zero-phase speed estimate, nothing fitted}."""
     seg = ev.pb.test if seg is None else seg
     D0 = jnp.zeros((seg.X0.shape[0], 4))
-    D = ev.solve_states(D0, seg, iters=6)
+    D = ev.solve_states(D0, seg, iters=8, grow=True)
     return {"fitted_states": channel_fit(ev, D, seg), "measured_states": channel_fit(ev, D0, seg)}
 
 
-def run(preset, rec: Recording, opt: FitOptions = FitOptions(), log=None) -> tuple[FitResult, Problem]:
-    """The whole fit. ``log``: a function taking a line (default: nothing)."""
+def solve(pb: Problem, opt: FitOptions, log=None) -> FitResult:
+    """The fit of a prepared problem (``prepare``). ``log``: a function taking a line."""
     log = log or (lambda s: None)
     t0 = time.time()
-    pb = prepare(preset, rec, opt)
     space = pb.setup.space
     g = jnp.zeros(space.n + 1)
-    D = jnp.zeros((pb.train.X0.shape[0], 4))
-    D = solve_states(pb, g, D)
+    D = Eval(pb, g).solve_states(jnp.zeros((pb.train.X0.shape[0], 4)), pb.train, iters=8, grow=True)
     for i, stage in enumerate(opt.stages):
         if stage == "adam" and opt.adam_steps:
             g, D = adam_stage(pb, g, D, opt, log)
@@ -467,7 +497,7 @@ def run(preset, rec: Recording, opt: FitOptions = FitOptions(), log=None) -> tup
             g, D = lbfgs_stage(pb, g, D, opt, log)
         if i == 0:  # channel scales from the residuals of the first stage's fit
             pb.sc = rescale(pb, g, D)  # D and the offset are in units of sc.state, sc.offset: unchanged
-            D = solve_states(pb, g, D)
+            D = solve_states(pb, g, D, iters=10)
     c = cost(pb, g, D)
     cov, s2, tau = covariance(pb, g, D)
     vals = np.asarray(space.values(g[:-1]))
@@ -495,6 +525,11 @@ def run(preset, rec: Recording, opt: FitOptions = FitOptions(), log=None) -> tup
                         f"determine it (largest correlation {corr[i, j]:+.3f} with {names[j]})")
     ev = Eval(pb, g)
     channels = {"train": channel_fit(ev, D, pb.train), "heldout": heldout(ev)}
-    res = FitResult(names, values, {f: space.p0[i] for i, f in enumerate(names)}, se, se_white, corr, flags,
-                    channels, g, D, pb.sc, time.time() - t0, tau, c)
-    return res, pb
+    return FitResult(names, values, {f: space.p0[i] for i, f in enumerate(names)}, se, se_white, corr, flags,
+                     channels, g, D, pb.sc, time.time() - t0, tau, c)
+
+
+def run(preset, rec: Recording, opt: FitOptions = FitOptions(), log=None) -> tuple[FitResult, Problem]:
+    """``prepare`` then ``solve``."""
+    pb = prepare(preset, rec, opt)
+    return solve(pb, opt, log), pb

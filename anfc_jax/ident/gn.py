@@ -33,15 +33,17 @@ class Normal(NamedTuple):
     n_res: Any
 
 
-def normal_equations(setup, g, D, seg, sc, sp=None, fd_step: float = 1e-5) -> Normal:
+def normal_equations(setup, g, D, seg, sc, sp=None, fd_step: float = 1e-6) -> Normal:
     """JᵀWJ and JᵀWr by blocks at (g, D), with W the Huber IRLS weights of the current residuals.
 
     Columns of D: forward mode (one JVP per state component, all segments at once, since each
     segment depends on its own D_s only). Columns of g: central differences of the same compiled
-    residual function, step ``fd_step`` in θ (log parameters) and in offset units. Forward mode in
-    g is exact too, but XLA:CPU compiles a JVP whose tangent enters through the scalar plant
-    parameters into one fused loop body that runs ≈ 30× slower than the primal (measured: 0.15 s
-    against 5 ms for 64 segments of 250 samples, 9 parameters); 2·n_g primal runs cost ≈ 20×.
+    residual function, step ``fd_step`` in θ (log parameters) and in offset units (measured on
+    ``light`` at the optimum: JᵀWr within 1e-4 of the reverse-mode gradient, where forward differences
+    were 1–2 % off in J_m and α, enough to stall the last iterations). Forward mode in g would be exact, but XLA:CPU compiles a
+    JVP whose tangent enters through the scalar plant parameters into one fused loop body that runs
+    ≈ 30× slower than the primal (measured: 0.15 s against 5 ms for 64 segments of 250 samples,
+    9 parameters, and 10 s for the 10 tangents of jacfwd); 2·n_g primal runs cost ≈ 20×.
     """
     res = _residual_fn(setup)
     r = res(g, D, seg, sc, sp)
@@ -51,7 +53,7 @@ def normal_equations(setup, g, D, seg, sc, sp=None, fd_step: float = 1e-5) -> No
         e = jnp.zeros_like(g).at[i].set(fd_step)
         cols.append((res(g + e, D, seg, sc, sp) - res(g - e, D, seg, sc, sp)) / (2 * fd_step))
     A = jnp.stack(cols, axis=-1).reshape(S, L * C, -1)
-    B = jnp.stack([_jvp_d(setup)(g, D, seg, sc, sp, j) for j in range(4)], axis=-1).reshape(S, L * C, 4)
+    B = jnp.moveaxis(_jvp_d(setup)(g, D, seg, sc, sp), 0, -1).reshape(S, L * C, 4)
     return _assemble(A, B, r.reshape(S, L * C))
 
 
@@ -76,13 +78,18 @@ def _residual_fn(setup):
     return _CACHE[key]
 
 
+def jvp_states(fr, D):
+    """(4, S, L, C): the residuals' derivative in each state component j of every segment at once
+    (segments are independent, so one tangent e_j on all of them gives each its own column)."""
+    T = jnp.broadcast_to(jnp.eye(4, dtype=D.dtype)[:, None, :], (4,) + D.shape)
+    return jax.vmap(lambda t: jax.jvp(fr, (D,), (t,))[1])(T)
+
+
 def _jvp_d(setup):
     key = ("jvp_d", setup)
     if key not in _CACHE:
-        def f(g, D, seg, sc, sp, j):
-            tangent = jnp.zeros_like(D).at[:, j].set(1.0)
-            return jax.jvp(lambda d: model.residuals(setup, g, d, seg, sc, sp)[0], (D,), (tangent,))[1]
-        _CACHE[key] = jax.jit(f, static_argnums=5)
+        _CACHE[key] = jax.jit(lambda g, D, seg, sc, sp: jvp_states(
+            lambda d: model.residuals(setup, g, d, seg, sc, sp)[0], D))
     return _CACHE[key]
 
 

@@ -160,6 +160,18 @@ class Segments(NamedTuple):
     X0: np.ndarray  # (S, 4) initial-state guess [θl, ωl, θm, ωm]
     est0: Any  # speed estimator state at each segment start (SensorState, leading S), or None
     t0: np.ndarray  # (S,) s
+    W: Any = None  # (S, L) weight of each sample's residuals (None: 1); a horizon mask, see ``with_horizon``
+
+    def with_horizon(self, n: int) -> "Segments":
+        """The segments with only their first n samples in the residuals (the rest weighted 0). The
+        weights are always an array (ones for the full horizon), so that every horizon runs the same
+        compiled program."""
+        S, L = self.U.shape
+        return self._replace(W=np.broadcast_to((np.arange(L) < n).astype(float), (S, L)).copy())
+
+    @property
+    def full(self) -> bool:
+        return self.W is None or bool(np.all(np.asarray(self.W) == 1.0))
 
 
 class Setup(NamedTuple):
@@ -208,7 +220,7 @@ def make_segments(rec, u_applied: np.ndarray, L: int, lo: int, hi: int, speed_cf
     if speed_cfg is not None:
         V = np.stack([take(rec.omega_l), take(rec.omega_m)], axis=-1)
         est0 = estimator_states(rec, speed_cfg, speed_params, idx)
-    return Segments(idx, take(u_applied), Y, V, X0, est0, rec.t[idx])
+    return Segments(idx, take(u_applied), Y, V, X0, est0, rec.t[idx], np.ones((S, L)))
 
 
 def estimator_states(rec, scfg, sp, idx):
@@ -282,6 +294,8 @@ def residuals_of(setup: Setup, pl: PlantParams, off, D, seg: Segments, sc: Scale
     r = (ang - seg.Y) / sc.theta
     if setup.speed_cfg is not None:
         r = jnp.concatenate([r, (w - seg.V) / sc.omega], axis=-1)
+    if seg.W is not None:
+        r = r * jnp.asarray(seg.W)[..., None]
     return r, xe
 
 
