@@ -157,12 +157,12 @@ def simulate_torque_file(preset, path: str, out_dir: str) -> int:
     for c, a in (("t", t), ("u", u)):
         bad = np.nonzero(~np.isfinite(a))[0]
         if bad.size:
-            raise ValueError(f"{where}: column {c!r} row {bad[0] + 1}: {a[bad[0]]!r} is not a finite number")
+            raise ValueError(f"{where}: column {c!r} row {bad[0] + 1}: {float(a[bad[0]])!r} is not a finite number")
     h = float(preset.sim.h)
     dev = np.abs(t - (t[0] + h * np.arange(len(t))))
     bad = np.nonzero(dev > 1e-6 * h + 1e-9 * np.abs(t))[0]
     if bad.size:
-        raise ValueError(f"{where}: column 't' row {bad[0] + 1}: t = {t[bad[0]]!r} s is off the preset's sample grid "
+        raise ValueError(f"{where}: column 't' row {bad[0] + 1}: t = {float(t[bad[0]])!r} s is off the preset's sample grid "
                          f"t0 + k·h with h = sim.h = {h:g} s")
     out = common.prepare_out(out_dir)
     rec, truth = record.simulate(preset, u)

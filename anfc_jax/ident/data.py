@@ -120,13 +120,13 @@ def check(cols: dict, where: str, u_max: Optional[float] = None) -> Recording:
     for c in names:
         bad = np.nonzero(~np.isfinite(cols[c]))[0]
         if bad.size:
-            raise ValueError(f"{where}: column {c!r} row {bad[0] + 1}: {cols[c][bad[0]]!r} is not a finite number")
+            raise ValueError(f"{where}: column {c!r} row {bad[0] + 1}: {float(cols[c][bad[0]])!r} is not a finite number")
     t = cols["t"]
     dt = np.diff(t)
     bad = np.nonzero(dt <= 0)[0]
     if bad.size:
         i = bad[0] + 1
-        raise ValueError(f"{where}: column 't' row {i + 1}: t = {t[i]!r} s does not increase (row {i}: {t[i - 1]!r} s)")
+        raise ValueError(f"{where}: column 't' row {i + 1}: t = {float(t[i])!r} s does not increase (row {i}: {float(t[i - 1])!r} s)")
     step = float(np.median(dt))
     bad = np.nonzero(np.abs(dt - step) > UNIFORM_TOL * step)[0]
     if bad.size:

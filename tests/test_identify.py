@@ -1,0 +1,220 @@
+"""anfc excite / anfc identify (issue 16): recovery, the loss gradient, identifiability flags, bad data."""
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from anfc_jax import cli
+from anfc_jax.config import presets
+from anfc_jax.config.spec import SensorSpec
+from anfc_jax.ident import data, excite, fit, model, record
+
+REALISTIC = SensorSpec(encoder_counts_load=64000, encoder_counts_motor=64000, noise_load=2e-5, noise_motor=2e-5,
+                       speed="observer", observer_bw=320.0, delay=1, seed=11)
+
+
+def _servo(name="light"):
+    return presets.get(name).replace(sensor=REALISTIC)
+
+
+def _guess(truth, seed=0, spread=0.5):
+    """The truth's [model] and fitted [plant] fields each off by a seeded factor in e^±spread,
+    the backlash shape r·α and the friction shape F_s/F_c kept."""
+    rng = np.random.default_rng(seed)
+    f = {n: float(np.exp(rng.uniform(-spread, spread))) for n in model.FIT_DEFAULT}
+    pl, m = truth.plant, truth.model
+    alpha = pl.alpha * f["alpha"]
+    plant = pl._replace(alpha=alpha, r=pl.r * pl.alpha / alpha, Fc_m=pl.Fc_m * f["Fc_m"], Fs_m=pl.Fs_m * f["Fc_m"],
+                        Fc_l=pl.Fc_l * f["Fc_l"], Fs_l=pl.Fs_l * f["Fc_l"])
+    mdl = m._replace(**{n: getattr(m, n) * f[n] for n in model.MODEL_FIELDS})
+    return truth.replace(name="guess", plant=plant, model=mdl)
+
+
+def _recording(truth, guess, duration, seed=0):
+    ex = excite.design(guess, duration=duration, seed=seed)
+    rec, info = record.simulate(truth, ex.u)
+    return rec, info
+
+
+@pytest.mark.slow
+def test_recovery_on_a_short_recording():
+    """light, realistic sensor with seeded noise, 3 s designed from a guess off by up to 1.6×."""
+    truth = _servo("light")
+    guess = _guess(truth)
+    rec, _ = _recording(truth, guess, 3.0)
+    res, pb = fit.run(guess, rec, fit.FitOptions(progress=False))
+    v, p = res.values, truth.plant
+    rel = lambda a, b: abs(a / b - 1)
+    for n in ("J_m", "J_l", "k", "Fc_m", "Fc_l"):
+        assert rel(v[n], getattr(p, n)) < 0.05, (n, v[n], getattr(p, n))
+    assert rel(v["b_m"] + v["b_l"], p.b_m + p.b_l) < 0.05
+    assert rel(v["alpha"], p.alpha) < 0.2 or "alpha" in res.flags
+    # the fit beats its start by far, and predicts the held-out part as well as the true model (≤ 2×)
+    start = {n: getattr(guess.model, n) if n in model.MODEL_FIELDS else getattr(guess.plant, n) for n in res.names}
+    assert max(rel(start[n], getattr(p, n)) for n in ("J_m", "k")) > 0.2
+    true_ho = fit.heldout(fit.Eval(pb, plant=p))["fitted_states"]
+    for c in ("theta_l", "theta_m"):
+        assert res.channels["heldout"]["fitted_states"][c]["rms"] <= 2 * true_ho[c]["rms"]
+
+
+@pytest.fixture(scope="module")
+def small_problem():
+    """Four segments of 30 samples of a light recording (2 s, realistic sensor) and their problem."""
+    truth = _servo("light")
+    duration = 2.0
+    rec, _ = _recording(truth, truth, duration)
+    pb = fit.prepare(truth, rec, fit.FitOptions(progress=False, segment=0.03))
+    sub = lambda a: None if a is None else a[:4]
+    seg = pb.train._replace(**{k: sub(getattr(pb.train, k)) for k in ("start", "U", "Y", "V", "X0", "t0", "W")},
+                            est0=jax.tree_util.tree_map(lambda a: a[:4], pb.train.est0))
+    return pb, seg
+
+
+def test_loss_gradient_matches_finite_differences(small_problem):
+    pb, seg = small_problem
+    setup = pb.setup
+    rng = np.random.default_rng(3)
+    g = jnp.asarray(rng.normal(0, 0.05, pb.setup.space.n + 1))  # parameters a few % off the truth
+    D = jnp.asarray(rng.normal(0, 0.5, (seg.U.shape[0], 4)))
+    f = jax.jit(lambda g, D: model.loss(setup, g, D, seg, pb.sc, pb.sp))
+    gg, gD = jax.jit(jax.grad(f, argnums=(0, 1)))(g, D)
+    assert float(jnp.linalg.norm(gg)) > 0
+    eps = 1e-6
+    for i in range(g.shape[0]):
+        e = jnp.zeros_like(g).at[i].set(eps)
+        fd = (f(g + e, D) - f(g - e, D)) / (2 * eps)
+        assert abs(float(gg[i]) - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-3 * float(jnp.max(jnp.abs(gg)))), i
+    for s, j in ((0, 0), (1, 1), (2, 2), (3, 3), (0, 3)):
+        e = jnp.zeros_like(D).at[s, j].set(eps)
+        fd = (f(g, D + e) - f(g, D - e)) / (2 * eps)
+        assert abs(float(gD[s, j]) - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-3 * float(jnp.max(jnp.abs(gD)))), (s, j)
+
+
+def test_gauss_newton_gradient_is_the_loss_gradient(small_problem):
+    """JᵀWr of the block normal equations (finite-difference columns in g, JVP columns in D) equals
+    the reverse-mode gradient of Σ Huber: the LM polish and the standard errors rest on it."""
+    from anfc_jax.ident import gn
+
+    pb, seg = small_problem
+    rng = np.random.default_rng(4)
+    g = jnp.asarray(rng.normal(0, 0.05, pb.setup.space.n + 1))
+    D = jnp.asarray(rng.normal(0, 0.5, (seg.U.shape[0], 4)))
+    ne = gn.normal_equations(pb.setup, g, D, seg, pb.sc, pb.sp)
+    total = lambda g, D: jnp.sum(model.huber(model.residuals(pb.setup, g, D, seg, pb.sc, pb.sp)[0]))
+    gg, gD = jax.jit(jax.grad(total, argnums=(0, 1)))(g, D)
+    np.testing.assert_allclose(np.asarray(ne.bg), np.asarray(gg), rtol=1e-4, atol=1e-6 * float(jnp.max(jnp.abs(gg))))
+    np.testing.assert_allclose(np.asarray(ne.bd), np.asarray(gD), rtol=1e-6, atol=1e-9 * float(jnp.max(jnp.abs(gD))))
+
+
+def _one_sided(truth, duration):
+    """A torque that never reverses: the shaft stays on one side of the gap all the time."""
+    h = truth.sim.h
+    t = np.arange(int(round(duration / h))) * h
+    u_max = truth.plant.u_max
+    u = 0.45 * u_max + 0.25 * u_max * np.sin(2 * np.pi * 30 * t) * np.sin(2 * np.pi * 0.9 * t) \
+        + 0.1 * u_max * np.sin(2 * np.pi * 170 * t)
+    return u
+
+
+@pytest.mark.slow
+def test_alpha_is_flagged_when_the_gap_is_never_crossed():
+    truth = _servo("light")
+    names = ("J_m", "J_l", "k", "alpha", "b_m", "b_l")
+    opt = fit.FitOptions(fit=names, progress=False, lm_iters=15)
+    rec, info = record.simulate(truth, _one_sided(truth, 2.0))
+    x = info["x"]
+    assert np.min(x[50:, 2] - x[50:, 0]) > truth.plant.alpha  # in contact on one side throughout
+    res, _ = fit.run(truth, rec, opt)
+    assert "alpha" in res.flags and "not determine" in res.flags["alpha"] or "bound" in res.flags["alpha"]
+    for n in ("J_m", "J_l", "k"):
+        assert n not in res.flags, (n, res.flags)
+    # the same servo with a record that crosses the gap determines α
+    rec2, info2 = _recording(truth, truth, 2.0)
+    tw = info2["x"][:, 2] - info2["x"][:, 0]
+    assert tw.min() < -truth.plant.alpha and tw.max() > truth.plant.alpha
+    res2, _ = fit.run(truth, rec2, opt)
+    assert "alpha" not in res2.flags and abs(res2.values["alpha"] / truth.plant.alpha - 1) < 0.05
+
+
+def test_excitation_within_limits_and_band_crosses_the_gap():
+    truth = _servo("soft")
+    ex = excite.design(truth, duration=15.0)
+    b = ex.band
+    assert np.max(np.abs(ex.u)) <= 0.9 * truth.plant.u_max + 1e-12
+    assert b.f_lo < b.f_a < b.f_r < b.f_hi <= 0.4 / truth.sim.h
+    assert ex.u[0] == 0.0 and abs(ex.u[-1]) < 1e-3 * truth.plant.u_max  # from rest, back to rest
+    U = np.abs(np.fft.rfft(ex.u))
+    f = np.fft.rfftfreq(len(ex.u), truth.sim.h)
+    inband = (f >= b.f_lo) & (f <= b.f_hi)
+    assert U[inband].sum() > 0.5 * U[f > b.f_s * 1.5].sum()
+    _, info = record.simulate(truth, ex.u)
+    x = info["x"]
+    tw = x[:, 2] - x[:, 0]
+    a = truth.plant.alpha
+    assert tw.min() < -a and tw.max() > a  # both contact sides: the gap is crossed
+    assert x[:, 1].min() < -0.1 and x[:, 1].max() > 0.1 and x[:, 3].min() < -0.1 and x[:, 3].max() > 0.1
+    with pytest.raises(ValueError, match="--duration must be >= "):
+        excite.design(truth, duration=2.0)
+
+
+def _write_csv(path, cols):
+    path.write_text(data.csv_text(cols))
+
+
+def _good_cols(n=4000, h=1e-3):
+    t = np.arange(n) * h
+    return {"t": t, "u": 0.5 * np.sin(20 * t), "theta_m": 0.1 * np.sin(3 * t), "theta_l": 0.1 * np.sin(3 * t)}
+
+
+@pytest.mark.parametrize("defect, message", [
+    ("missing", "column 'theta_l' is missing"),
+    ("nan", "column 'theta_m' row 101: nan is not a finite number"),
+    ("nonmonotonic", "column 't' row 51: t = "),
+    ("nonuniform", "column 't' row 31: step"),
+    ("torque", "column 'u' row 201: |u| = 9 N·m is above the preset's torque limit plant.u_max = 4 N·m"),
+    ("short", "the record is 1 s long, shorter than the 1.798 s that the band of preset 'light' needs"),
+    ("text", "column 'u' row 7: 'abc' is not a number"),
+])
+def test_bad_data_exits_2_with_nothing_written(tmp_path, capsys, defect, message):
+    cols = _good_cols()
+    if defect == "missing":
+        del cols["theta_l"]
+    elif defect == "nan":
+        cols["theta_m"][100] = np.nan
+    elif defect == "nonmonotonic":
+        cols["t"][50] = cols["t"][49]
+    elif defect == "nonuniform":
+        cols["t"][30:] += 0.0005
+    elif defect == "torque":
+        cols["u"][200] = -9.0
+    elif defect == "short":
+        cols = {k: v[:1000] for k, v in cols.items()}
+    f = tmp_path / "rec.csv"
+    _write_csv(f, cols)
+    if defect == "text":
+        lines = f.read_text().splitlines()
+        cells = lines[7].split(",")
+        cells[1] = "abc"
+        lines[7] = ",".join(cells)
+        f.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    assert cli.main(["identify", "--data", str(f), "--preset", "light", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("anfc: error: ") and message in err, err
+    assert not out.exists()
+
+
+def test_good_data_reads_back_exactly(tmp_path):
+    """The writer and the reader agree (CSV, CSV.gz, NPZ), and a clean recording passes every check."""
+    cols = _good_cols()
+    rec = data.Recording(cols["t"], cols["u"], cols["theta_m"], cols["theta_l"], source="x")
+    for name in ("r.csv", "r.csv.gz", "r.npz"):
+        p = str(tmp_path / name)
+        data.write(p, rec, fmt="%.17g")
+        back = data.load(p, u_max=4.0)
+        for c in ("t", "u", "theta_m", "theta_l"):
+            np.testing.assert_array_equal(getattr(back, c), getattr(rec, c))
+        assert not back.has_speeds
