@@ -12,6 +12,7 @@ from anfc_jax import cli
 from anfc_jax.config import presets
 
 
+@pytest.mark.slow
 def test_reproduce_writes_figures_and_table(tmp_path, capsys):
     out = tmp_path / "rep"
     assert cli.main(["reproduce", "--preset", "default", "--out", str(out), "--horizon", "3"]) == 0
@@ -61,6 +62,9 @@ def test_presets_listing_and_show(capsys):
     d = tomllib.loads(capsys.readouterr().out)
     assert d["anfc"]["k"] == [2.0, 4.0, 8.0, 3.0] and d["sim"]["gain_form"] == "paper"
     assert d["anfc"]["lam"] == [1.5, 12.0, 15.0, 8.0] and d["sensor"]["speed"] == "exact"
+    assert cli.main(["presets", "show", "default"]) == 0  # the feed-forward as written: J_m + J_l = 0.01 + 0.2
+    text = capsys.readouterr().out
+    assert "\nka = 0.21\n" in text and "\nkv = 1.0\n" in text, text
 
 
 def test_simulate_run_table_chirp_and_command_line_override(tmp_path):
@@ -108,6 +112,7 @@ def test_bad_input_exits_2_with_one_line_and_keeps_results(tmp_path, capsys, arg
     assert sorted(os.listdir(out)) == ["metrics.json"]
 
 
+@pytest.mark.slow
 def test_console_script_exit_status(tmp_path):
     r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", "reproduce", "--preset", "nosuch",
                         "--out", str(tmp_path)], capture_output=True, text=True)
@@ -115,3 +120,18 @@ def test_console_script_exit_status(tmp_path):
     assert "unknown preset 'nosuch'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", "frobnicate"], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_plugins_are_imported_only_for_their_command_and_help_is_plain_text():
+    """A built-in command imports no plugin (``anfc study`` would import tuning and optax); the
+    top-level help still lists the plugins, and shows no RST markup."""
+    code = ("import sys; from anfc_jax import cli\n"
+            "try:\n    rc = cli.main(sys.argv[1:])\nexcept SystemExit as exc:\n    rc = exc.code\n"
+            "print('loaded', rc, 'tuning.study_cli' in sys.modules, 'optax' in sys.modules)")
+    runs = {args[0]: subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
+            for args in (["presets"], ["--help"])}
+    assert runs["presets"].stdout.strip().splitlines()[-1] == "loaded 0 False False", runs["presets"].stderr[-2000:]
+    out = runs["--help"].stdout
+    assert out.strip().splitlines()[-1] == "loaded 0 True True" and "study" in out, out
+    assert "The anfc command:" in out and "``" not in out, out

@@ -76,7 +76,7 @@ def test_apply_equals_the_preset_toml_path():
     ({"params": {"plant.foo": [1.0]}}, "unknown parameter name 'plant.foo'"),
     ({"params": {"ctrl.k": [1.0]}}, "unknown parameter name 'ctrl.k'"),
     ({"params": {"anc.phiinf": [1.0]}}, "unknown parameter name 'anc.phiinf'"),
-    ({"params": {"anfc.k[4]": [1.0]}}, "index out of range"),
+    ({"params": {"anfc.k[4]": [1.0]}}, "index 4 out of range for anfc.k of shape (4,)"),
     ({"params": {"plant.alpha[0]": [1.0]}}, "scalar and takes no index"),
     ({"params": {"plant.alpha": {"min": 0.05, "max": 0.01, "num": 3}}}, "min must be < max"),
     ({"params": {"plant.alpha": {"min": 0.01, "max": 0.05}}}, "needs num"),
@@ -85,7 +85,10 @@ def test_apply_equals_the_preset_toml_path():
     ({"params": {"plant.alpha": {"min": 0.0, "max": 0.05, "num": 3, "scale": "log"}}}, "needs min > 0"),
     ({"params": {"plant.alpha": {"min": 0.01, "max": 0.05, "step": 3}}}, "unknown key 'step'"),
     ({"params": {"plant.alpha": []}}, "list of values is empty"),
-    ({"params": {"plant.alpha": ["big"]}}, "must be a finite number"),
+    ({"params": {"plant.alpha": ["big"]}}, "params.'plant.alpha'[0] must be a number, got 'big'"),
+    ({"params": {"plant.alpha": [float("inf")]}}, "params.'plant.alpha'[0] must be finite, got inf"),
+    ({"params": {"esn.n": [4, 8]}}, "unknown parameter name 'esn.n'"),
+    ({"params": {"sim.h": [0.001]}}, "unknown parameter name 'sim.h'"),
     ({"params": {"plant.alpha": [0.01]}, "mode": "random"}, "random mode needs samples"),
     ({"params": {"plant.alpha": [0.01]}, "mode": "lattice"}, "mode must be"),
     ({"params": {"plant.alpha": [0.01]}, "n_ref": 3}, "unknown key 'n_ref'"),
@@ -134,6 +137,7 @@ def sweep_run(tmp_path_factory):
     return str(cfg), out
 
 
+@pytest.mark.slow
 def test_sweep_end_to_end(sweep_run):
     cfg, out = sweep_run
     rows = batch.read_csv(os.path.join(out, "runs.csv"))
@@ -169,6 +173,7 @@ def test_sweep_end_to_end(sweep_run):
     assert row["tv_u"] == pytest.approx(float(m["tv_u"]), rel=1e-9)
 
 
+@pytest.mark.slow
 def test_sweep_bad_input_exit_2(sweep_run, tmp_path, capsys):
     cfg, out = sweep_run
     before = open(os.path.join(out, "runs.csv")).read()
@@ -184,3 +189,22 @@ def test_sweep_bad_input_exit_2(sweep_run, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and needle in err[0], (args, err)
     assert open(os.path.join(out, "runs.csv")).read() == before
+
+
+def test_heat_map_panels_share_one_colour_scale_valid_for_the_metric(tmp_path):
+    """Equal values get equal colours in every controller's panel, and a scale with no spread
+    stays within the metric's values (a rate of 0 everywhere: 0 to 1, not -0.1 to 0.1)."""
+    from anfc_jax.experiments import figures, stats
+
+    zeros = {c: np.zeros((2, 3)) for c in ("anfc", "anc", "pid")}
+    painted = figures.heatmap_figure("a", [1, 2, 3], "b", [1, 2], zeros, "rate", str(tmp_path / "h.png"),
+                                     bounds=stats.BOUNDS["violation_rate_runs"])
+    for c in ("anc", "pid"):
+        np.testing.assert_array_equal(painted[c], painted["anfc"])
+    assert figures.color_limits(np.zeros(6), stats.BOUNDS["violation_rate_runs"]) == (0.0, 1.0)
+    assert figures.color_limits(np.zeros(4), stats.BOUNDS["diverged"]) == (0.0, 2.0)
+    assert figures.color_limits([0.003, 0.003, np.nan], stats.BOUNDS["max_abs_e1_p95"]) == pytest.approx((0.0027, 0.0033))
+    assert figures.color_limits([0.2, np.nan, 0.05, 0.1], stats.BOUNDS["violation_rate_runs"]) == (0.05, 0.2)
+    spread = {"anfc": np.array([[0.0, 0.5]]), "pid": np.array([[0.5, 1.0]])}
+    painted = figures.heatmap_figure("a", [1, 2], "b", [1], spread, "rate", str(tmp_path / "s.png"), bounds=(0, 1))
+    np.testing.assert_array_equal(painted["anfc"][0, 1], painted["pid"][0, 0])  # 0.5 in both panels

@@ -26,6 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ..sim.params import FunnelParams, SimConfig
 from ..sim import sensor as sensor_mod
 from ..sim.rollout import narrow, rollout
+from ..sim.trees import stack, tile  # noqa: F401 (re-exported by batch)
 
 DEFAULT_MAX_CHUNK = 512
 LANES = 8  # per-device batch padded to a multiple of this (SIMD width of float64 on AVX-512)
@@ -33,8 +34,9 @@ BYTES_PER_CASE = 256 * 1024  # generous estimate for a metrics-only vmapped roll
 
 
 @dataclasses.dataclass(frozen=True)
-class Study:
-    """What to run. ``inputs(controller, idx)`` gives stacked (params, plant, ref) for case
+class Job:
+    """A batch job: a fixed list of cases run by one or more controllers (the word "study"
+    is kept for ``anfc study``). ``inputs(controller, idx)`` gives stacked (params, plant, ref) for case
     indices ``idx``; ``meta(idx)`` gives one dict of descriptive columns per case."""
 
     n_cases: int
@@ -160,20 +162,9 @@ def auto_chunk(n_cases: int, n_dev: int, max_chunk: int = DEFAULT_MAX_CHUNK) -> 
     return max(n_dev, (c // n_dev) * n_dev) if c >= n_dev else c
 
 
-def tile(tree, n: int):
-    """A pytree of one controller's parameters repeated along a new leading axis of size n."""
-    return jax.tree_util.tree_map(
-        lambda x: np.broadcast_to(np.asarray(x, dtype=float), (n,) + np.shape(x)).copy(), tree)
-
-
-def stack(trees):
-    """Pytrees of the same structure stacked along a new leading axis (float host arrays)."""
-    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x, float) for x in xs]), *trees)
-
-
 def chunk_cache(make: Callable) -> Callable:
     """``make(idx)`` remembered for the last chunk only: a chunk's inputs are built once and
-    read by every controller (and by ``Study.meta``) before the next chunk starts."""
+    read by every controller (and by ``Job.meta``) before the next chunk starts."""
     memo = {}
 
     def cached(idx):

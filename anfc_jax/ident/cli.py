@@ -65,7 +65,7 @@ def _log(msg: str) -> None:
 
 
 def cmd_excite(args) -> int:
-    from .. import io
+    from .. import files
     from ..config import presets
     from ..cli import common
     from . import excite
@@ -75,7 +75,7 @@ def cmd_excite(args) -> int:
     out = common.prepare_out(args.out)
     files = excite.write(ex, out, preset.name)
     b = ex.band
-    io.write_json(os.path.join(out, "excitation.json"), {
+    files.write_json(os.path.join(out, "excitation.json"), {
         "preset": preset.name, "duration_s": args.duration, "h": float(preset.sim.h), "seed": args.seed,
         "band_hz": [b.f_lo, b.f_hi], "slow_hz": b.f_s, "anti_resonance_hz": b.f_a, "resonance_hz": b.f_r,
         "slow_amplitude": ex.A_s, "multisine_peak": ex.A_m, "u_max": float(preset.plant.u_max),
@@ -141,7 +141,7 @@ def simulate_torque_file(preset, path: str, out_dir: str) -> int:
     """``anfc simulate --torque-file``: the open-loop experiment of ``record.simulate``."""
     import numpy as np
 
-    from .. import io
+    from .. import files
     from ..cli import common
     from ..config import presets
     from . import data, record
@@ -168,9 +168,9 @@ def simulate_torque_file(preset, path: str, out_dir: str) -> int:
     rec, truth = record.simulate(preset, u)
     rec = data.Recording(t, u, rec.theta_m, rec.theta_l, rec.omega_m, rec.omega_l, rec.source)
     data.write(os.path.join(out, "recording.csv"), rec)
-    io.write_npz(os.path.join(out, "trajectory.npz"), t=t, x=truth["x"], u=truth["u_applied"], u_cmd=u,
+    files.write_npz(os.path.join(out, "trajectory.npz"), t=t, x=truth["x"], u=truth["u_applied"], u_cmd=u,
                  x_meas=np.column_stack([rec.theta_l, rec.omega_l, rec.theta_m, rec.omega_m]))
-    io.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
+    files.write_text(os.path.join(out, "preset.toml"), presets.to_toml(preset))
     sat = float(np.mean(np.abs(u) > preset.plant.u_max))
     print(f"open loop on {preset.name}: {len(t)} samples of {h:g} s, peak |u| {np.max(np.abs(u)):.4g} N·m "
           f"({100 * sat:.3g} % above u_max, limited), |θl| ≤ {np.max(np.abs(truth['x'][:, 0])):.4g} rad")

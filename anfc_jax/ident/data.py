@@ -159,14 +159,14 @@ def csv_text(cols: dict, fmt: str = "%.10g") -> str:
 
 def write(path: str, rec: Recording, fmt: str = "%.10g") -> None:
     """Write a recording as CSV (``.csv``, or gzip-compressed ``.csv.gz``) or NPZ, atomically."""
-    from .. import io
+    from .. import files
 
     cols = {"t": rec.t, "u": rec.u, "theta_m": rec.theta_m, "theta_l": rec.theta_l}
     if rec.has_speeds:
         cols.update(omega_m=rec.omega_m, omega_l=rec.omega_l)
     if path.endswith(".npz"):
-        io.write_npz(path, **cols)
+        files.write_npz(path, **cols)
     elif path.endswith(".gz"):
-        io.write_bytes(path, gzip.compress(csv_text(cols, fmt).encode(), mtime=0))
+        files.write_bytes(path, gzip.compress(csv_text(cols, fmt).encode(), mtime=0))
     else:
-        io.write_text(path, csv_text(cols, fmt))
+        files.write_text(path, csv_text(cols, fmt))

@@ -112,10 +112,10 @@ def write(ex: Excitation, out: str, preset_name: str) -> list[str]:
     """excitation.csv (t, u) and excitation.png (the signal, a zoom and its spectrum) in ``out``."""
     import os
 
-    from .. import io
+    from .. import files
     from .data import csv_text
 
-    io.write_text(os.path.join(out, "excitation.csv"), csv_text({"t": ex.t, "u": ex.u}))
+    files.write_text(os.path.join(out, "excitation.csv"), csv_text({"t": ex.t, "u": ex.u}))
     _figure(ex, os.path.join(out, "excitation.png"), preset_name)
     return ["excitation.csv", "excitation.png"]
 
@@ -125,7 +125,7 @@ def _figure(ex: Excitation, path: str, name: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .. import io
+    from .. import files
 
     b = ex.band
     fig, ax = plt.subplots(3, 1, figsize=(9, 8))
@@ -145,5 +145,5 @@ def _figure(ex: Excitation, path: str, name: str) -> None:
     ax[2].axvspan(b.f_lo, b.f_hi, color="C1", alpha=0.1)
     ax[2].set(xlabel="f (Hz)", ylabel="|U(f)|", title=f"spectrum; band {b.f_lo:.3g}–{b.f_hi:.3g} Hz shaded")
     fig.tight_layout()
-    io.save_figure(fig, path, dpi=110)
+    files.save_figure(fig, path, dpi=110)
     plt.close(fig)

@@ -30,12 +30,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..config import fields
 from ..sim import sensor as sensor_mod
 from . import gn, model
 from .data import Recording
 from .excite import band
 
 STAGES = ("adam", "lm", "lbfgs")
+OPTIONS = {"--segment": fields.number("> 0", "s"), "--holdout": fields.number("in (0, 0.9)"),
+           "--stages": fields.choice(STAGES), "--adam-steps": fields.integer(">= 0"),
+           "--lm-iters": fields.integer(">= 0"), "--lbfgs-iters": fields.integer(">= 0"),
+           "--box": fields.number("> 1"), "--delay": fields.integer(">= 0", "samples")}
 FLAG_REL_SE = 0.10  # a parameter whose relative standard error exceeds this is flagged
 SEGMENT_PERIODS = 12  # default segment: this many periods of the model's resonance ...
 SEGMENT_MAX = 0.25  # s, ... at most this long
@@ -60,21 +65,20 @@ class FitOptions:
     progress: bool = True
 
     def check(self) -> "FitOptions":
-        if self.segment is not None and not self.segment > 0:
-            raise ValueError(f"--segment must be > 0 s, got {self.segment!r}")
-        if not 0 < self.holdout < 0.9:
-            raise ValueError(f"--holdout must be in (0, 0.9), got {self.holdout!r}")
-        for s in self.stages:
-            if s not in STAGES:
-                raise ValueError(f"--stages: unknown stage {s!r}; choose from {', '.join(STAGES)}")
+        """The options checked by their ``OPTIONS`` rules (config/fields); ValueError naming the option."""
+        if self.segment is not None:
+            OPTIONS["--segment"].check("--segment", self.segment)
+        OPTIONS["--holdout"].check("--holdout", self.holdout)
         if not self.stages:
             raise ValueError("--stages must name at least one stage")
+        for s in self.stages:
+            OPTIONS["--stages"].check("--stages", s)
         for name in ("adam_steps", "lm_iters", "lbfgs_iters"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 0, got {v!r}")
-        if self.delay is not None and (isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0):
-            raise ValueError(f"--delay must be an integer >= 0 (samples), got {self.delay!r}")
+            opt = f"--{name.replace('_', '-')}"
+            OPTIONS[opt].check(opt, getattr(self, name))
+        OPTIONS["--box"].check("--box", self.box)
+        if self.delay is not None:
+            OPTIONS["--delay"].check("--delay", self.delay)
         return self
 
 

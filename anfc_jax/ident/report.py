@@ -6,8 +6,8 @@ import os
 
 import numpy as np
 
-from .. import io
-from ..config import presets
+from .. import files
+from ..config import presets, schema
 from . import fit, model
 
 
@@ -31,7 +31,7 @@ def identified_preset(preset, res: fit.FitResult, source: str):
     out = preset.replace(name=f"{preset.name}-identified",
                          description=f"{preset.name} with [plant] and [model] identified from {source} by anfc identify",
                          plant=plant, model=mdl)
-    return out.validate()
+    return schema.validate(out)
 
 
 def report_dict(preset, pb: fit.Problem, res: fit.FitResult, opt: fit.FitOptions, truth=None) -> dict:
@@ -107,8 +107,8 @@ def write_outputs(out: str, preset, pb: fit.Problem, res: fit.FitResult, opt: fi
     """identified.toml, report.json and fit.png in ``out``; returns the report."""
     ident = identified_preset(preset, res, pb.rec.source)
     rep = report_dict(preset, pb, res, opt, truth)
-    io.write_text(os.path.join(out, "identified.toml"), presets.to_toml(ident))
-    io.write_json(os.path.join(out, "report.json"), rep)
+    files.write_text(os.path.join(out, "identified.toml"), presets.to_toml(ident))
+    files.write_json(os.path.join(out, "report.json"), rep)
     figure(pb, res, os.path.join(out, "fit.png"))
     return rep
 
@@ -174,5 +174,5 @@ def figure(pb: fit.Problem, res: fit.FitResult, path: str) -> None:
         ax[3].legend(fontsize=7, loc="upper right")
     ax[-1].set_xlabel("t (s)")
     fig.tight_layout()
-    io.save_figure(fig, path, dpi=110)
+    files.save_figure(fig, path, dpi=110)
     plt.close(fig)

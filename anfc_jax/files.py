@@ -1,4 +1,5 @@
-"""Crash-safe output and exclusive use of an output folder.
+"""Crash-safe output and exclusive use of an output folder (``anfc_jax.files``; its old name,
+``anfc_jax.io``, shadowed the standard library's ``io`` and is gone).
 
 Every file is written to a temporary name in the same folder, flushed and fsync-ed, then
 renamed into place (``os.replace`` is atomic on POSIX), and the folder is fsync-ed so the
@@ -15,6 +16,9 @@ import time
 import numpy as np
 
 LOCK_NAME = ".anfc.lock"
+
+__all__ = ["LOCK_NAME", "OutLock", "check_out", "read_text", "save_figure", "write_bytes", "write_json", "write_npz",
+           "write_text"]
 
 
 def _tmp(path: str) -> str:
@@ -96,6 +100,13 @@ def save_figure(fig, path: str, **kw) -> None:
 
 
 # ------------------------------------------------------------------------------ exclusive use
+
+def check_out(path: str, option: str = "--out") -> str:
+    """``path`` unless it exists and is not a folder (ValueError naming ``option``); nothing is created."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"{option} {path!r} exists and is not a directory")
+    return path
+
 
 def _alive(pid: int) -> bool:
     try:
