@@ -38,10 +38,11 @@ def register(sub) -> None:
     i.add_argument("--segment", type=float, default=None, help="s, multiple-shooting segment "
                    "(default: 12 periods of the model's resonance, at most 0.25 s)")
     i.add_argument("--holdout", type=float, default=0.2, help="share at the end kept for the held-out check (0.2)")
-    i.add_argument("--stages", default="lm", help="comma list of adam, lm, lbfgs (default lm)")
-    i.add_argument("--adam-steps", type=int, default=150)
-    i.add_argument("--lm-iters", type=int, default=40)
-    i.add_argument("--lbfgs-iters", type=int, default=60)
+    d = _defaults()
+    i.add_argument("--stages", default=",".join(d.stages), help=f"comma list of adam, lm, lbfgs (default {','.join(d.stages)})")
+    i.add_argument("--adam-steps", type=int, default=d.adam_steps, help=f"(default {d.adam_steps})")
+    i.add_argument("--lm-iters", type=int, default=d.lm_iters, help=f"per horizon (default {d.lm_iters})")
+    i.add_argument("--lbfgs-iters", type=int, default=d.lbfgs_iters, help=f"(default {d.lbfgs_iters})")
     i.add_argument("--box", type=float, default=10.0, help="each parameter within [start/box, start·box] (10)")
     i.add_argument("--delay", type=int, default=None, help="samples from a logged command to its torque "
                    "(default: the preset's sensor.delay)")
@@ -53,6 +54,11 @@ def register(sub) -> None:
                    "(simulated data): report the errors and the true model's held-out fit")
     i.add_argument("--no-progress", action="store_true", help="no progress bar")
     i.set_defaults(func=cmd_identify)
+
+
+def _defaults():
+    from .fit import FitOptions
+    return FitOptions()
 
 
 def _fit_default():
@@ -73,7 +79,7 @@ def cmd_excite(args) -> int:
     preset = presets.load(args.preset)
     ex = excite.design(preset, args.duration, args.seed, args.speed_share, args.peak_share)
     out = common.prepare_out(args.out)
-    files = excite.write(ex, out, preset.name)
+    written = excite.write(ex, out, preset.name)
     b = ex.band
     files.write_json(os.path.join(out, "excitation.json"), {
         "preset": preset.name, "duration_s": args.duration, "h": float(preset.sim.h), "seed": args.seed,
@@ -83,7 +89,7 @@ def cmd_excite(args) -> int:
     print(f"excitation for {preset.name}: {args.duration:g} s, band {b.f_lo:.3g}–{b.f_hi:.3g} Hz (anti-resonance "
           f"{b.f_a:.3g} Hz, resonance {b.f_r:.3g} Hz), slow reversal {b.f_s:.3g} Hz × {ex.A_s:.3g} N·m, "
           f"peak |u| {max(abs(ex.u)):.3g} of {preset.plant.u_max:g} N·m")
-    print(f"wrote {out}/{', '.join(files + ['excitation.json'])}")
+    print(f"wrote {out}/{', '.join(written + ['excitation.json'])}")
     return 0
 
 

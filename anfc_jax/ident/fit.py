@@ -28,7 +28,6 @@ from typing import Any, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from ..config import fields
 from ..sim import sensor as sensor_mod
@@ -53,10 +52,10 @@ class FitOptions:
     fit: tuple = model.FIT_DEFAULT  # fitted [plant] fields
     segment: Optional[float] = None  # s, multiple-shooting segment (None: ``auto_segment`` of the preset's model)
     holdout: float = 0.2  # share of the record at its end kept for the held-out prediction
-    stages: tuple = ("adam", "lm")
+    stages: tuple = ("lm",)  # ``anfc identify``'s default (Adam first only from a start far off)
     adam_steps: int = 150
     adam_lr: float = 0.03  # per step, in log-parameter units
-    lm_iters: int = 30
+    lm_iters: int = 40
     lbfgs_iters: int = 60
     box: float = 10.0  # each parameter within [start/box, start·box]
     delay: Optional[int] = None  # samples between a logged command and its torque (None: the preset's)
@@ -296,6 +295,8 @@ def _bar(total, desc, on):
 
 
 def adam_stage(pb: Problem, g, D, opt: FitOptions, log):
+    import optax  # here, not at the top: ``anfc``'s parser reads FitOptions and imports no optax
+
     tx = optax.chain(optax.zero_nans(), optax.adam(optax.cosine_decay_schedule(opt.adam_lr, opt.adam_steps)))
     state = tx.init(g)
     best = (cost(pb, g, D), g, D)
@@ -380,6 +381,8 @@ def _lm(pb: Problem, g, D, seg, iters: int, tol: float, lam: float, progress: bo
 
 def lbfgs_stage(pb: Problem, g, D, opt: FitOptions, log):
     """optax L-BFGS on the variable-projection loss (D re-solved at every evaluation)."""
+    import optax
+
     holder = {"D": D}
 
     def value(gg):
