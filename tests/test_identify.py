@@ -60,17 +60,27 @@ def test_recovery_on_a_short_recording():
         assert res.channels["heldout"]["fitted_states"][c]["rms"] <= 2 * true_ho[c]["rms"]
 
 
-@pytest.fixture(scope="module")
-def small_problem():
+def _small(use_speeds):
     """Four segments of 30 samples of a light recording (2 s, realistic sensor) and their problem."""
     truth = _servo("light")
-    duration = 2.0
-    rec, _ = _recording(truth, truth, duration)
-    pb = fit.prepare(truth, rec, fit.FitOptions(progress=False, segment=0.03))
+    rec, _ = _recording(truth, truth, 2.0)
+    pb = fit.prepare(truth, rec, fit.FitOptions(progress=False, segment=0.03, use_speeds=use_speeds))
     sub = lambda a: None if a is None else a[:4]
+    est0 = None if pb.train.est0 is None else jax.tree_util.tree_map(lambda a: a[:4], pb.train.est0)
     seg = pb.train._replace(**{k: sub(getattr(pb.train, k)) for k in ("start", "U", "Y", "V", "X0", "t0", "W")},
-                            est0=jax.tree_util.tree_map(lambda a: a[:4], pb.train.est0))
+                            est0=est0)
     return pb, seg
+
+
+@pytest.fixture(scope="module")
+def small_problem():
+    """Angles only (the quick tier: no speed estimator in the compiled loss)."""
+    return _small(False)
+
+
+@pytest.fixture(scope="module")
+def small_problem_speeds():
+    return _small(True)
 
 
 def test_loss_gradient_matches_finite_differences(small_problem):
@@ -93,12 +103,13 @@ def test_loss_gradient_matches_finite_differences(small_problem):
         assert abs(float(gD[s, j]) - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-3 * float(jnp.max(jnp.abs(gD)))), (s, j)
 
 
-def test_gauss_newton_gradient_is_the_loss_gradient(small_problem):
+@pytest.mark.slow
+def test_gauss_newton_gradient_is_the_loss_gradient(small_problem_speeds):
     """JᵀWr of the block normal equations (finite-difference columns in g, JVP columns in D) equals
     the reverse-mode gradient of Σ Huber: the LM polish and the standard errors rest on it."""
     from anfc_jax.ident import gn
 
-    pb, seg = small_problem
+    pb, seg = small_problem_speeds
     rng = np.random.default_rng(4)
     g = jnp.asarray(rng.normal(0, 0.05, pb.setup.space.n + 1))
     D = jnp.asarray(rng.normal(0, 0.5, (seg.U.shape[0], 4)))
@@ -109,34 +120,43 @@ def test_gauss_newton_gradient_is_the_loss_gradient(small_problem):
     np.testing.assert_allclose(np.asarray(ne.bd), np.asarray(gD), rtol=1e-6, atol=1e-9 * float(jnp.max(jnp.abs(gD))))
 
 
-def _one_sided(truth, duration):
-    """A torque that never reverses: the shaft stays on one side of the gap all the time."""
+def _small_twist(truth, duration, share=0.01):
+    """A torque so small that the twist stays within ±α/4: the shaft never reaches either contact
+    side of the gap. With the smooth dead zone (r = 2/α) f(Δ) = Δ − α·tanh(Δ/α) ≈ Δ³/(3α²) there, so
+    such a record determines k/α² but neither k nor α."""
     h = truth.sim.h
     t = np.arange(int(round(duration / h))) * h
-    u_max = truth.plant.u_max
-    u = 0.45 * u_max + 0.25 * u_max * np.sin(2 * np.pi * 30 * t) * np.sin(2 * np.pi * 0.9 * t) \
-        + 0.1 * u_max * np.sin(2 * np.pi * 170 * t)
-    return u
+    w = np.minimum(t / 0.2, 1.0)
+    w = w * w * (3 - 2 * w)
+    s = share * truth.plant.u_max
+    return w * s * (np.sin(2 * np.pi * 1.0 * t) + 0.5 * np.sin(2 * np.pi * 20 * t) + 0.5 * np.sin(2 * np.pi * 55 * t + 1)
+                    + 0.5 * np.sin(2 * np.pi * 130 * t + 2))
 
 
 @pytest.mark.slow
 def test_alpha_is_flagged_when_the_gap_is_never_crossed():
     truth = _servo("light")
+    p = truth.plant
     names = ("J_m", "J_l", "k", "alpha", "b_m", "b_l")
     opt = fit.FitOptions(fit=names, progress=False, lm_iters=15)
-    rec, info = record.simulate(truth, _one_sided(truth, 2.0))
-    x = info["x"]
-    assert np.min(x[50:, 2] - x[50:, 0]) > truth.plant.alpha  # in contact on one side throughout
+    rec, info = record.simulate(truth, _small_twist(truth, 2.0))
+    tw = info["x"][:, 2] - info["x"][:, 0]
+    assert np.max(np.abs(tw)) < 0.3 * p.alpha  # never near a contact side
     res, _ = fit.run(truth, rec, opt)
-    assert "alpha" in res.flags and "not determine" in res.flags["alpha"] or "bound" in res.flags["alpha"]
-    for n in ("J_m", "J_l", "k"):
-        assert n not in res.flags, (n, res.flags)
+    v = res.values
+    for n in ("alpha", "k"):
+        assert n in res.flags and "do not determine" in res.flags[n], (n, res.flags)
+    i, j = names.index("k"), names.index("alpha")
+    assert res.corr[i, j] > 0.99  # only k/α² is determined ...
+    assert abs((v["k"] / v["alpha"] ** 2) / (p.k / p.alpha ** 2) - 1) < 0.02  # ... and it is
+    for n in ("J_m", "J_l"):
+        assert n not in res.flags and abs(v[n] / getattr(p, n) - 1) < 0.05, (n, v[n], res.flags)
     # the same servo with a record that crosses the gap determines α
     rec2, info2 = _recording(truth, truth, 2.0)
     tw = info2["x"][:, 2] - info2["x"][:, 0]
-    assert tw.min() < -truth.plant.alpha and tw.max() > truth.plant.alpha
+    assert tw.min() < -p.alpha and tw.max() > p.alpha
     res2, _ = fit.run(truth, rec2, opt)
-    assert "alpha" not in res2.flags and abs(res2.values["alpha"] / truth.plant.alpha - 1) < 0.05
+    assert "alpha" not in res2.flags and abs(res2.values["alpha"] / p.alpha - 1) < 0.05
 
 
 def test_excitation_within_limits_and_band_crosses_the_gap():
