@@ -238,3 +238,26 @@ def test_good_data_reads_back_exactly(tmp_path):
         for c in ("t", "u", "theta_m", "theta_l"):
             np.testing.assert_array_equal(getattr(back, c), getattr(rec, c))
         assert not back.has_speeds
+
+
+def test_excite_then_simulate_torque_file_writes_a_recording_identify_reads(tmp_path):
+    """The first two commands of the workflow: anfc excite's CSV, played by anfc simulate --torque-file,
+    is a recording that passes every check, sample for sample the open-loop experiment of record.simulate."""
+    ex_dir, rec_dir = tmp_path / "ex", tmp_path / "rec"
+    assert cli.main(["excite", "--preset", "light", "--duration", "2", "--out", str(ex_dir)]) == 0
+    u = data.read_columns(str(ex_dir / "excitation.csv"))
+    p = presets.get("light")
+    assert len(u["t"]) == 2000 and 0.7 * p.plant.u_max < np.max(np.abs(u["u"])) <= 0.9 * p.plant.u_max + 1e-9
+    assert json.loads((ex_dir / "excitation.json").read_text())["min_record_s"] < 2.0
+    assert cli.main(["simulate", "--preset", "light", "--torque-file", str(ex_dir / "excitation.csv"),
+                     "--out", str(rec_dir)]) == 0
+    rec = data.load(str(rec_dir / "recording.csv"), u_max=p.plant.u_max)
+    assert rec.has_speeds and len(rec.t) == 2000
+    ref, _ = record.simulate(p, u["u"])
+    np.testing.assert_allclose(rec.theta_l, ref.theta_l, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(rec.omega_m, ref.omega_m, rtol=1e-9, atol=1e-9)
+    assert np.ptp(rec.theta_l) > 0.1  # it moved
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,u\n0,0\n0.001,1\n0.003,1\n")
+    assert cli.main(["simulate", "--preset", "light", "--torque-file", str(bad), "--out", str(tmp_path / "b")]) == 2
+    assert not (tmp_path / "b").exists()
