@@ -74,7 +74,7 @@ def _small(use_speeds):
 
 @pytest.fixture(scope="module")
 def small_problem():
-    """Angles only (the quick tier: no speed estimator in the compiled loss)."""
+    """Angles only (no speed estimator in the compiled loss)."""
     return _small(False)
 
 
@@ -83,6 +83,7 @@ def small_problem_speeds():
     return _small(True)
 
 
+@pytest.mark.slow  # compiling the reverse-mode gradient of the scanned RK4 alone takes 12-30 s here
 def test_loss_gradient_matches_finite_differences(small_problem):
     pb, seg = small_problem
     setup = pb.setup
