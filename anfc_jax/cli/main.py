@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import files
 from ..config import presets, run, schema
-from ..sim import controllers
+from ..sim import controllers, ref_table
 from ..sim.references import PAPER_CASES
 from . import common as cliutil
 
@@ -151,6 +151,7 @@ def cmd_simulate(args) -> int:
 
         return simulate_torque_file(preset, args.torque_file, args.out)
     controller, ref = spec.controller, spec.ref(preset.ramp)
+    ref_table.check_covers(ref, float(preset.sim.horizon))
     out = cliutil.prepare_out(args.out)
     res = _run_one(preset, controller, ref, None if spec.x0 is None else np.asarray(spec.x0, float))
     r = res.record

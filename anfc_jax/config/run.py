@@ -18,7 +18,7 @@ import dataclasses
 from typing import Optional
 
 from ..sim import controllers, references
-from .fields import check_keys, check_table, choice, number, numbers_list, rows, vector
+from .fields import check_keys, check_table, choice, number, numbers_list, rows, string, vector
 
 _RAMP = number(">= 0", "s", note="0 = raw")
 REFERENCE = {
@@ -32,8 +32,9 @@ REFERENCE = {
     "p2p": {"moves": rows(references.N_MOVES, (number(unit="s"), number("> 0", "s"), number(unit="rad")),
                           "[t0, duration, dx]"),
             "offset": number(unit="rad", default=0.0)},
+    "file": {"path": string(doc="CSV (t, x_d[, xd_dot]; .csv.gz too) or NPZ; relative to the working directory")},
 }
-REQUIRED = {"multisine": ("amplitudes", "periods"), "p2p": ("moves",)}
+REQUIRED = {"multisine": ("amplitudes", "periods"), "p2p": ("moves",), "file": ("path",)}
 
 
 def run_fields() -> dict:
@@ -57,6 +58,9 @@ class Reference:
             return references.multisine(v["amplitudes"], v["periods"], v["phases"], ramp=v["ramp"])
         if self.kind == "chirp":
             return references.chirp(v["amplitude"], v["f0"], v["f1"], v["T"], ramp=v["ramp"])
+        if self.kind == "file":
+            from ..sim import ref_table
+            return ref_table.load(v["path"])
         return references.point_to_point(v["moves"], v["offset"])
 
 

@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import trees
+from .ref_table import TableRef
+from .ref_table import value_and_derivative as _table_value_and_derivative
 
 N_SINES = 8
 N_MOVES = 8
@@ -125,6 +127,8 @@ class SplitRef(NamedTuple):
 
 def split(ref: RefParams) -> "SplitRef":
     """Per-component view of a reference with its loop-invariant factors (2π·f, chirp rate)."""
+    if isinstance(ref, TableRef):  # a reference from a file (sim/ref_table.py)
+        return ref
     split = lambda a: tuple(a[..., j] for j in range(a.shape[-1]))
     return SplitRef(split(ref.amp), split(2.0 * jnp.pi * ref.freq), split(ref.phase), ref.chirp_amp,
                  ref.chirp_f0, (ref.chirp_f1 - ref.chirp_f0) / (2.0 * ref.chirp_T),
@@ -138,6 +142,8 @@ def split_value_and_derivative(r: SplitRef, t, chirp: bool = True):
 
     ``chirp=False`` (static) leaves the chirp term out: only for references whose chirp
     amplitude is 0 in every run, where the term adds exactly 0 (``rollout.narrow`` decides)."""
+    if isinstance(r, TableRef):
+        return _table_value_and_derivative(r, t)
     osc = dosc = moves = dmoves = 0.0
     for amp, w, ph in zip(r.amp, r.w, r.phase):
         arg = w * t + ph
