@@ -9,5 +9,5 @@
     report     identified.toml, report.json, fit.png
     cli        ``anfc excite``, ``anfc identify``
 
-docs/identification.md explains the method and what the fit recovers.
+docs/identify.md explains the method and what the fit recovers.
 """
