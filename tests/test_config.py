@@ -349,13 +349,15 @@ def test_run_table_builds_the_reference_the_library_would():
                    "['case', 'controller', 'reference', 'x0']"),
     ({"case": "case1", "reference": {"kind": "sine"}}, "[run] takes either case or reference, not both"),
     ({"reference": 3}, "[run.reference] must be a table, got 3"),
-    ({"reference": {"kind": "square"}}, "run.reference.kind must be one of ['sine', 'multisine', 'chirp', 'p2p'], "
+    ({"reference": {"kind": "square"}}, "run.reference.kind must be one of ['sine', 'multisine', 'chirp', 'p2p', 'file'], "
                                         "got 'square'"),
     ({"reference": {"kind": "sine", "period": 0.0}}, "run.reference.period must be > 0, got 0.0"),
     ({"reference": {"kind": "sine", "amplitude": {"a": 1}}}, "run.reference.amplitude must be a number, got {'a': 1}"),
     ({"reference": {"kind": "sine", "ramp": -1.0}}, "run.reference.ramp must be >= 0 (0 = raw), got -1.0"),
     ({"reference": {"kind": "p2p", "ramp": 1.0, "moves": [[0, 1, 1]]}}, "unknown key run.reference.ramp in a p2p"),
     ({"reference": {"kind": "p2p"}}, "run.reference.moves is required for kind 'p2p'"),
+    ({"reference": {"kind": "file"}}, "run.reference.path is required for kind 'file'"),
+    ({"reference": {"kind": "file", "path": 3}}, "run.reference.path must be a string, got 3"),
     ({"reference": {"kind": "p2p", "moves": []}}, "run.reference.moves must be a list of 1 to 8 rows "
                                                    "[t0, duration, dx], got []"),
     ({"reference": {"kind": "p2p", "moves": [[0.0, -1.0, 1.0]]}}, "run.reference.moves[0][1] must be > 0, got -1.0"),
