@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import files
 from ..config import presets, run, schema
-from ..sim import controllers
+from ..sim import controllers, ref_table
 from ..sim.references import PAPER_CASES
 from . import common as cliutil
 
@@ -146,7 +146,12 @@ def cmd_simulate(args) -> int:
 
     cliutil.enable_x64(args.dtype)
     preset, spec = _load_config(args)
+    if args.torque_file is not None:
+        from ..ident.cli import simulate_torque_file
+
+        return simulate_torque_file(preset, args.torque_file, args.out)
     controller, ref = spec.controller, spec.ref(preset.ramp)
+    ref_table.check_covers(ref, float(preset.sim.horizon))
     out = cliutil.prepare_out(args.out)
     res = _run_one(preset, controller, ref, None if spec.x0 is None else np.asarray(spec.x0, float))
     r = res.record
@@ -199,6 +204,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    "(controller, case or reference, x0)")
     p.add_argument("--controller", default=None, choices=controllers.names())
     p.add_argument("--case", default=None, choices=PAPER_CASES)
+    p.add_argument("--torque-file", default=None, help="open loop: play the torque commands of a CSV/NPZ "
+                   "(columns t, u; e.g. from anfc excite) through the preset's actuator, plant and sensors and "
+                   "write recording.csv (t, u, theta_m, theta_l, omega_m, omega_l) for anfc identify")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("presets", help="list presets; 'presets show NAME' prints one as TOML")
@@ -207,8 +215,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_presets)
 
     from . import batch  # anfc compare / anfc sweep
+    from ..ident import cli as ident_cli  # anfc excite / anfc identify
 
     batch.register(sub)
+    ident_cli.register(sub)
     plugins = [] if command in sub.choices else _plugins()  # a built-in command imports no plugin
     for ep in plugins:  # sub-commands of packages built on top (e.g. ``anfc study`` from tuning)
         if command in {e.name for e in plugins} and ep.name != command:

@@ -1,0 +1,264 @@
+"""anfc excite / anfc identify (issue 16): recovery, the loss gradient, identifiability flags, bad data."""
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from anfc_jax import cli
+from anfc_jax.config import presets
+from anfc_jax.config.spec import SensorSpec
+from anfc_jax.ident import data, excite, fit, model, record
+
+REALISTIC = SensorSpec(encoder_counts_load=64000, encoder_counts_motor=64000, noise_load=2e-5, noise_motor=2e-5,
+                       speed="observer", observer_bw=320.0, delay=1, seed=11)
+
+
+def _servo(name="light"):
+    return presets.get(name).replace(sensor=REALISTIC)
+
+
+def _guess(truth, seed=0, spread=0.5):
+    """The truth's [model] and fitted [plant] fields each off by a seeded factor in e^±spread,
+    the backlash shape r·α and the friction shape F_s/F_c kept."""
+    rng = np.random.default_rng(seed)
+    f = {n: float(np.exp(rng.uniform(-spread, spread))) for n in model.FIT_DEFAULT}
+    pl, m = truth.plant, truth.model
+    alpha = pl.alpha * f["alpha"]
+    plant = pl._replace(alpha=alpha, r=pl.r * pl.alpha / alpha, Fc_m=pl.Fc_m * f["Fc_m"], Fs_m=pl.Fs_m * f["Fc_m"],
+                        Fc_l=pl.Fc_l * f["Fc_l"], Fs_l=pl.Fs_l * f["Fc_l"])
+    mdl = m._replace(**{n: getattr(m, n) * f[n] for n in model.MODEL_FIELDS})
+    return truth.replace(name="guess", plant=plant, model=mdl)
+
+
+def _recording(truth, guess, duration, seed=0):
+    ex = excite.design(guess, duration=duration, seed=seed)
+    rec, info = record.simulate(truth, ex.u)
+    return rec, info
+
+
+@pytest.mark.slow
+def test_recovery_on_a_short_recording():
+    """light, realistic sensor with seeded noise, 3 s designed from a guess off by up to 1.6×."""
+    truth = _servo("light")
+    guess = _guess(truth)
+    rec, _ = _recording(truth, guess, 3.0)
+    res, pb = fit.run(guess, rec, fit.FitOptions(progress=False))
+    v, p = res.values, truth.plant
+    rel = lambda a, b: abs(a / b - 1)
+    for n in ("J_m", "J_l", "k", "Fc_m", "Fc_l"):
+        assert rel(v[n], getattr(p, n)) < 0.05, (n, v[n], getattr(p, n))
+    assert rel(v["b_m"] + v["b_l"], p.b_m + p.b_l) < 0.05
+    assert rel(v["alpha"], p.alpha) < 0.2 or "alpha" in res.flags
+    # the fit beats its start by far, and predicts the held-out part as well as the true model (≤ 2×)
+    start = {n: getattr(guess.model, n) if n in model.MODEL_FIELDS else getattr(guess.plant, n) for n in res.names}
+    assert max(rel(start[n], getattr(p, n)) for n in ("J_m", "k")) > 0.2
+    true_ho = fit.heldout(fit.Eval(pb, plant=p))["fitted_states"]
+    for c in ("theta_l", "theta_m"):
+        assert res.channels["heldout"]["fitted_states"][c]["rms"] <= 2 * true_ho[c]["rms"]
+
+
+def _small(use_speeds):
+    """Four segments of 30 samples of a light recording (2 s, realistic sensor) and their problem."""
+    truth = _servo("light")
+    rec, _ = _recording(truth, truth, 2.0)
+    pb = fit.prepare(truth, rec, fit.FitOptions(progress=False, segment=0.03, use_speeds=use_speeds))
+    sub = lambda a: None if a is None else a[:4]
+    est0 = None if pb.train.est0 is None else jax.tree_util.tree_map(lambda a: a[:4], pb.train.est0)
+    seg = pb.train._replace(**{k: sub(getattr(pb.train, k)) for k in ("start", "U", "Y", "V", "X0", "t0", "W")},
+                            est0=est0)
+    return pb, seg
+
+
+@pytest.fixture(scope="module")
+def small_problem():
+    """Angles only (no speed estimator in the compiled loss)."""
+    return _small(False)
+
+
+@pytest.fixture(scope="module")
+def small_problem_speeds():
+    return _small(True)
+
+
+@pytest.mark.slow  # compiling the reverse-mode gradient of the scanned RK4 alone takes 12-30 s here
+def test_loss_gradient_matches_finite_differences(small_problem):
+    pb, seg = small_problem
+    setup = pb.setup
+    rng = np.random.default_rng(3)
+    g = jnp.asarray(rng.normal(0, 0.05, pb.setup.space.n + 1))  # parameters a few % off the truth
+    D = jnp.asarray(rng.normal(0, 0.5, (seg.U.shape[0], 4)))
+    f = jax.jit(lambda g, D: model.loss(setup, g, D, seg, pb.sc, pb.sp))
+    gg, gD = jax.jit(jax.grad(f, argnums=(0, 1)))(g, D)
+    assert float(jnp.linalg.norm(gg)) > 0
+    eps = 1e-6
+    for i in range(g.shape[0]):
+        e = jnp.zeros_like(g).at[i].set(eps)
+        fd = (f(g + e, D) - f(g - e, D)) / (2 * eps)
+        assert abs(float(gg[i]) - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-3 * float(jnp.max(jnp.abs(gg)))), i
+    for s, j in ((0, 0), (1, 1), (2, 2), (3, 3), (0, 3)):
+        e = jnp.zeros_like(D).at[s, j].set(eps)
+        fd = (f(g, D + e) - f(g, D - e)) / (2 * eps)
+        assert abs(float(gD[s, j]) - float(fd)) <= 1e-5 * max(abs(float(fd)), 1e-3 * float(jnp.max(jnp.abs(gD)))), (s, j)
+
+
+@pytest.mark.slow
+def test_gauss_newton_gradient_is_the_loss_gradient(small_problem_speeds):
+    """JᵀWr of the block normal equations (finite-difference columns in g, JVP columns in D) equals
+    the reverse-mode gradient of Σ Huber: the LM polish and the standard errors rest on it."""
+    from anfc_jax.ident import gn
+
+    pb, seg = small_problem_speeds
+    rng = np.random.default_rng(4)
+    g = jnp.asarray(rng.normal(0, 0.05, pb.setup.space.n + 1))
+    D = jnp.asarray(rng.normal(0, 0.5, (seg.U.shape[0], 4)))
+    ne = gn.normal_equations(pb.setup, g, D, seg, pb.sc, pb.sp)
+    total = lambda g, D: jnp.sum(model.huber(model.residuals(pb.setup, g, D, seg, pb.sc, pb.sp)[0]))
+    gg, gD = jax.jit(jax.grad(total, argnums=(0, 1)))(g, D)
+    np.testing.assert_allclose(np.asarray(ne.bg), np.asarray(gg), rtol=1e-4, atol=1e-6 * float(jnp.max(jnp.abs(gg))))
+    np.testing.assert_allclose(np.asarray(ne.bd), np.asarray(gD), rtol=1e-6, atol=1e-9 * float(jnp.max(jnp.abs(gD))))
+
+
+def _small_twist(truth, duration, share=0.01):
+    """A torque so small that the twist stays within ±α/4: the shaft never reaches either contact
+    side of the gap. With the smooth dead zone (r = 2/α) f(Δ) = Δ − α·tanh(Δ/α) ≈ Δ³/(3α²) there, so
+    such a record determines k/α² but neither k nor α."""
+    h = truth.sim.h
+    t = np.arange(int(round(duration / h))) * h
+    w = np.minimum(t / 0.2, 1.0)
+    w = w * w * (3 - 2 * w)
+    s = share * truth.plant.u_max
+    return w * s * (np.sin(2 * np.pi * 1.0 * t) + 0.5 * np.sin(2 * np.pi * 20 * t) + 0.5 * np.sin(2 * np.pi * 55 * t + 1)
+                    + 0.5 * np.sin(2 * np.pi * 130 * t + 2))
+
+
+@pytest.mark.slow
+def test_alpha_is_flagged_when_the_gap_is_never_crossed():
+    truth = _servo("light")
+    p = truth.plant
+    names = ("J_m", "J_l", "k", "alpha", "b_m", "b_l")
+    opt = fit.FitOptions(fit=names, progress=False, lm_iters=15)
+    rec, info = record.simulate(truth, _small_twist(truth, 2.0))
+    tw = info["x"][:, 2] - info["x"][:, 0]
+    assert np.max(np.abs(tw)) < 0.3 * p.alpha  # never near a contact side
+    res, _ = fit.run(truth, rec, opt)
+    v = res.values
+    for n in ("alpha", "k"):
+        assert n in res.flags and "do not determine" in res.flags[n], (n, res.flags)
+    i, j = names.index("k"), names.index("alpha")
+    assert res.corr[i, j] > 0.99  # only k/α² is determined ...
+    assert abs((v["k"] / v["alpha"] ** 2) / (p.k / p.alpha ** 2) - 1) < 0.02  # ... and it is
+    for n in ("J_m", "J_l"):
+        assert n not in res.flags and abs(v[n] / getattr(p, n) - 1) < 0.05, (n, v[n], res.flags)
+    # the same servo with a record that crosses the gap determines α
+    rec2, info2 = _recording(truth, truth, 2.0)
+    tw = info2["x"][:, 2] - info2["x"][:, 0]
+    assert tw.min() < -p.alpha and tw.max() > p.alpha
+    res2, _ = fit.run(truth, rec2, opt)
+    assert "alpha" not in res2.flags and abs(res2.values["alpha"] / p.alpha - 1) < 0.05
+
+
+def test_excitation_within_limits_and_band_crosses_the_gap():
+    truth = _servo("soft")
+    ex = excite.design(truth, duration=15.0)
+    b = ex.band
+    assert np.max(np.abs(ex.u)) <= 0.9 * truth.plant.u_max + 1e-12
+    assert b.f_lo < b.f_a < b.f_r < b.f_hi <= 0.4 / truth.sim.h
+    assert ex.u[0] == 0.0 and abs(ex.u[-1]) < 1e-3 * truth.plant.u_max  # from rest, back to rest
+    U = np.abs(np.fft.rfft(ex.u))
+    f = np.fft.rfftfreq(len(ex.u), truth.sim.h)
+    inband = (f >= b.f_lo) & (f <= b.f_hi)
+    assert U[inband].sum() > 0.5 * U[f > b.f_s * 1.5].sum()
+    _, info = record.simulate(truth, ex.u)
+    x = info["x"]
+    tw = x[:, 2] - x[:, 0]
+    a = truth.plant.alpha
+    assert tw.min() < -a and tw.max() > a  # both contact sides: the gap is crossed
+    assert x[:, 1].min() < -0.1 and x[:, 1].max() > 0.1 and x[:, 3].min() < -0.1 and x[:, 3].max() > 0.1
+    with pytest.raises(ValueError, match="--duration must be >= "):
+        excite.design(truth, duration=2.0)
+
+
+def _write_csv(path, cols):
+    path.write_text(data.csv_text(cols))
+
+
+def _good_cols(n=4000, h=1e-3):
+    t = np.arange(n) * h
+    return {"t": t, "u": 0.5 * np.sin(20 * t), "theta_m": 0.1 * np.sin(3 * t), "theta_l": 0.1 * np.sin(3 * t)}
+
+
+@pytest.mark.parametrize("defect, message", [
+    ("missing", "column 'theta_l' is missing"),
+    ("nan", "column 'theta_m' row 101: nan is not a finite number"),
+    ("nonmonotonic", "column 't' row 51: t = "),
+    ("nonuniform", "column 't' row 31: step"),
+    ("torque", "column 'u' row 201: |u| = 9 N·m is above the preset's torque limit plant.u_max = 4 N·m"),
+    ("short", "the record is 1 s long, shorter than the 1.798 s that the band of preset 'light' needs"),
+    ("text", "column 'u' row 7: 'abc' is not a number"),
+])
+def test_bad_data_exits_2_with_nothing_written(tmp_path, capsys, defect, message):
+    cols = _good_cols()
+    if defect == "missing":
+        del cols["theta_l"]
+    elif defect == "nan":
+        cols["theta_m"][100] = np.nan
+    elif defect == "nonmonotonic":
+        cols["t"][50] = cols["t"][49]
+    elif defect == "nonuniform":
+        cols["t"][30:] += 0.0005
+    elif defect == "torque":
+        cols["u"][200] = -9.0
+    elif defect == "short":
+        cols = {k: v[:1000] for k, v in cols.items()}
+    f = tmp_path / "rec.csv"
+    _write_csv(f, cols)
+    if defect == "text":
+        lines = f.read_text().splitlines()
+        cells = lines[7].split(",")
+        cells[1] = "abc"
+        lines[7] = ",".join(cells)
+        f.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    assert cli.main(["identify", "--data", str(f), "--preset", "light", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("anfc: error: ") and message in err, err
+    assert not out.exists()
+
+
+def test_good_data_reads_back_exactly(tmp_path):
+    """The writer and the reader agree (CSV, CSV.gz, NPZ), and a clean recording passes every check."""
+    cols = _good_cols()
+    rec = data.Recording(cols["t"], cols["u"], cols["theta_m"], cols["theta_l"], source="x")
+    for name in ("r.csv", "r.csv.gz", "r.npz"):
+        p = str(tmp_path / name)
+        data.write(p, rec, fmt="%.17g")
+        back = data.load(p, u_max=4.0)
+        for c in ("t", "u", "theta_m", "theta_l"):
+            np.testing.assert_array_equal(getattr(back, c), getattr(rec, c))
+        assert not back.has_speeds
+
+
+def test_excite_then_simulate_torque_file_writes_a_recording_identify_reads(tmp_path):
+    """The first two commands of the workflow: anfc excite's CSV, played by anfc simulate --torque-file,
+    is a recording that passes every check, sample for sample the open-loop experiment of record.simulate."""
+    ex_dir, rec_dir = tmp_path / "ex", tmp_path / "rec"
+    assert cli.main(["excite", "--preset", "light", "--duration", "2", "--out", str(ex_dir)]) == 0
+    u = data.read_columns(str(ex_dir / "excitation.csv"))
+    p = presets.get("light")
+    assert len(u["t"]) == 2000 and 0.7 * p.plant.u_max < np.max(np.abs(u["u"])) <= 0.9 * p.plant.u_max + 1e-9
+    assert json.loads((ex_dir / "excitation.json").read_text())["min_record_s"] < 2.0
+    assert cli.main(["simulate", "--preset", "light", "--torque-file", str(ex_dir / "excitation.csv"),
+                     "--out", str(rec_dir)]) == 0
+    rec = data.load(str(rec_dir / "recording.csv"), u_max=p.plant.u_max)
+    assert rec.has_speeds and len(rec.t) == 2000
+    ref, _ = record.simulate(p, u["u"])
+    np.testing.assert_allclose(rec.theta_l, ref.theta_l, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(rec.omega_m, ref.omega_m, rtol=1e-9, atol=1e-9)
+    assert np.ptp(rec.theta_l) > 0.1  # it moved
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,u\n0,0\n0.001,1\n0.003,1\n")
+    assert cli.main(["simulate", "--preset", "light", "--torque-file", str(bad), "--out", str(tmp_path / "b")]) == 2
+    assert not (tmp_path / "b").exists()
