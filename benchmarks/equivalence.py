@@ -15,6 +15,10 @@ cases and on a batch of 8 random ramped sines:
    jit-vs-no-jit difference (the rounding noise floor of this loop, which amplifies
    ulp-level differences by ≈ 1e8 over 2 s), and the run metrics.
 
+The reference ramp-in changed on purpose since (issue 19: the C³ smoothstep): the original loop is
+given the current reference function, and the DSC laws run with the original's feed-forward
+through the CTDs (``ff = 0``), without the adaptation gate and the braking curve.
+
 The step-level comparison needs the carry layout of ``anfc_jax.sim.rollout.LoopCarry``
 (commits from the layer restructuring on); an older commit is refused with a message, as
 is one not in the local history (an sdist or a shallow clone: skipped, status 0).
@@ -65,8 +69,13 @@ def old_config(orig_params, cfg):
     return orig_params.SimConfig(**vals)
 
 
-def compare(commit: str = DEFAULT_COMMIT, horizon: float = 2.0, controllers=("anfc", "anc", "pid")) -> dict:
-    """{"one_sample": {name: worst relative difference}, "runs": [...]} (see the module docstring)."""
+def compare(commit: str = DEFAULT_COMMIT, horizon: float = 2.0, controllers=("anfc", "anc", "pid"),
+            generic_m: bool = False) -> dict:
+    """{"one_sample": {name: worst relative difference}, "runs": [...]} (see the module docstring).
+
+    ``generic_m``: the one-sample step keeps the CTD exponent traced (as the original does) instead of
+    the static m = 0.5 of ``rollout()``, whose square-root chain differs from the general power by a few
+    ulp; the step is then the original's bit for bit."""
     import jax
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
@@ -82,6 +91,10 @@ def compare(commit: str = DEFAULT_COMMIT, horizon: float = 2.0, controllers=("an
     from anfc_jax.config import presets
     from anfc_jax.sim import references
     from anfc_jax.sim import rollout as n_ro
+    # the reference function changed on purpose after that commit (issue 19: the C³ ramp-in); the original
+    # loop gets the current one, so that the comparison measures the loop and not the reference
+    o_refs = importlib.import_module("anfc_orig.sim.references")
+    o_refs.split_value_and_derivative = lambda r, t: references.split_value_and_derivative(r, t)
     P = presets.get("default")
     cfg = P.sim.replace(horizon=horizon)
     ocfg = old_config(o_par, cfg)
@@ -91,9 +104,13 @@ def compare(commit: str = DEFAULT_COMMIT, horizon: float = 2.0, controllers=("an
     x0 = jnp.zeros(4)
     for ctrl in controllers:
         params, plant = P.params(ctrl), P.plant
+        if hasattr(params, "ff"):  # the original law: the CTD feed-forward, no gate, no braking (issue 19)
+            params = params._replace(ff=0.0, adapt_gate=0.0, brake=0.0)
         for name, ref in refs.items():
             batched = np.ndim(ref.offset) > 0
             ncfg = n_ro.narrow(cfg, plant, ref, params)  # as rollout() runs it
+            if generic_m:
+                ncfg = ncfg.replace(ctd_m=None)
             tref = n_ro.trim_reference(ref)
 
             def old_loop(r):

@@ -59,8 +59,9 @@ def reference(ref, t, chirp=True):
     T_r = ref.ramp
     inside = t < T_r
     safe = np.where(T_r > 0, T_r, 1.0)
-    ramp = np.where(inside, 0.5 * (1.0 - np.cos(np.pi * t / safe)), 1.0)
-    dramp = np.where(inside, 0.5 * np.sin(np.pi * t / safe) * (np.pi / safe), 0.0)
+    s = t / safe  # 7th-order smoothstep 35s⁴ − 84s⁵ + 70s⁶ − 20s⁷ and its derivative 140s³(1 − s)³/T_r
+    ramp = np.where(inside, s ** 4 * (35.0 + s * (-84.0 + s * (70.0 - 20.0 * s))), 1.0)
+    dramp = np.where(inside, 140.0 * (s * (1.0 - s)) ** 3 / safe, 0.0)
     return ref.offset + ramp * osc + moves, dramp * osc + ramp * dosc + dmoves
 
 

@@ -82,7 +82,7 @@ def test_narrowed_numpy_loop_does_the_jax_loops_work(plant_change):
 
 def test_current_step_equals_the_step_before_the_performance_work():
     """benchmarks/equivalence.py: one sample of the current (narrowed) step applied to the carry
-    of the original loop (commit before issue 10) gives the original's numbers to ≤ 1e-15.
+    of the original loop (commit before issue 10) gives the original's numbers exactly.
     Whole runs: over this short horizon the jit/no-jit floor is itself ~1e-16, so the runs are
     held to the per-sample bound grown over 30 samples (1e-13); over 2 s the script measures
     them 100× inside the floor (benchmarks/README.md)."""
@@ -91,10 +91,13 @@ def test_current_step_equals_the_step_before_the_performance_work():
 
     if not commit_available(equivalence.DEFAULT_COMMIT):
         pytest.skip(f"commit {equivalence.DEFAULT_COMMIT} not in the local history (shallow clone)")
-    res = equivalence.compare(horizon=0.03, controllers=("anfc",))
+    # with the CTD exponent traced as in the original, one sample is the original's bit for bit (the
+    # static m = 0.5 of rollout() takes its powers from square roots, a few ulp from the general power:
+    # up to 5 ulp of the carry inside the C³ ramp-in, where the CTD values are ~1e-8; the runs below use it)
+    res = equivalence.compare(horizon=0.03, controllers=("anfc",), generic_m=True)
     assert set(res["one_sample"]) == {"anfc case1", "anfc case2", "anfc 8 sines"}
     for name, v in res["one_sample"].items():
-        assert v["carry"] <= 1e-15 and v["outputs"] <= 1e-15, (name, v)
+        assert v["carry"] == 0.0 and v["outputs"] == 0.0, (name, v)
     for r in res["runs"]:
         assert r["current_vs_original"] <= 1e-13 and r["metrics"] <= 1e-13, r
 

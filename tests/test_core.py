@@ -273,7 +273,8 @@ def test_vmap_equals_loop(default):
 
 
 def test_gradients_match_finite_differences(default):
-    cfg = default.sim.replace(horizon=0.15)
+    # 0.25 s: the C³ ramp-in starts as t⁴, so over 0.15 s the loss barely saw λ3 of the CTDs (|∂| ≈ 4e-6)
+    cfg = default.sim.replace(horizon=0.25)
     P = default.params("anfc")
     ref = references.paper_case("case1", default.ramp)
 
@@ -367,10 +368,11 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default):
     assert not narrow(cfg, default.plant, ref).chirp and narrow(cfg, default.plant, chirp).chirp
     assert narrow(cfg, default.plant, references.stack([ref, chirp])).chirp
     assert narrow(cfg, default.plant, ref).plant_structure == plant.structure_of(default.plant)
+    narrowed_ff = narrow(cfg, default.plant, ref, default.params("anfc")).ref_ff  # the law's, compared elsewhere
     for pl in (default.plant, default.plant._replace(deadzone=1.0, dl_amp=0.5, dl_freq=2.0, Fs_m=0.3, c_s=0.2)):
         narrowed = rollout("anfc", default.params("anfc"), pl, ref, default.spec, cfg)
         # generic plant and reference structure; the CTD exponent static in both (compared below)
-        generic = make_rollout("anfc", cfg.replace(ctd_m=0.5, model_damping=False))(
+        generic = make_rollout("anfc", cfg.replace(ctd_m=0.5, model_damping=False, ref_ff=narrowed_ff))(
             default.params("anfc"), pl, ref, default.spec, jnp.zeros(4), None)
         for a, b in zip(jax.tree_util.tree_leaves(narrowed.record), jax.tree_util.tree_leaves(generic.record)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -431,7 +433,8 @@ def test_dsc_law_cancels_the_shaft_damping_exactly(default):
 
     c_s = 0.7
     pl = _ideal_damped_plant(c_s)
-    P = default.params("anc")  # ANC: v_i = −k_i·e_i, so the designed accelerations are known
+    P = default.params("anc")._replace(ff=0.0)  # ANC: v_i = −k_i·e_i, so the designed accelerations are known
+    sim = default.sim.replace(ref_ff="ctd")  # υ2 is α̇1 (the exact feed-forward would add ẍ_d)
     rng = np.random.default_rng(3)
     for _ in range(5):
         x = rng.normal(size=4) * np.array([1.0, 5.0, 1.0, 5.0])
@@ -441,7 +444,7 @@ def test_dsc_law_cancels_the_shaft_damping_exactly(default):
         for model_c in (c_s, 0.0):
             q = P._replace(model=P.model._replace(c_s=model_c))
             law = _law(q, jnp.asarray(ups), jnp.asarray(Phi), jnp.asarray(W), jnp.zeros(4), jnp.zeros(4), meas,
-                       default.sim, funnel_on=False)
+                       sim, funnel_on=False)
             e, alphas = np.asarray(law.e), np.asarray(law.alphas)
             load = plant.dynamics_components((x[0], x[1], alphas[2], x[3]), 0.0, 0.0, pl)[1]
             motor = plant.dynamics_components(tuple(x), law.u, 0.0, pl)[3]

@@ -36,7 +36,7 @@ import re
 import typing
 
 from ..sim import controllers
-from ..sim.params import GAIN_FORMS, ModelParams, PIDParams, PlantParams, SimConfig
+from ..sim.params import GAIN_FORMS, REF_FF, ModelParams, PIDParams, PlantParams, SimConfig
 from .fields import (Field, check_keys, check_names, check_table, choice, flag, integer, matrix, number,
                      string, vector)
 from .spec import DSCSpec, ESNSpec, Preset, SensorSpec
@@ -63,6 +63,8 @@ RULES: dict = {
         "chirp": flag(stored=False, doc="derived from the reference by rollout (static structure)"),
         "ctd_m": flag(stored=False, doc="derived from the controller's CTD exponents by rollout (static structure)"),
         "model_damping": flag(stored=False, doc="derived from the controller's model c_s by rollout (static structure)"),
+        "ref_ff": flag(stored=False, doc="derived from the DSC controller's ref_ff by rollout (static structure)"),
+        "demand": flag(stored=False, doc="set by `anfc compare --demand` (over-limit metrics; static structure)"),
     },
     PlantParams: {
         **{f: number("> 0", u) for f, u in (("J_m", "kg·m²"), ("J_l", "kg·m²"), ("k", "N·m/rad"),
@@ -107,6 +109,11 @@ RULES: dict = {
         "rec_eps": number("in (0, 1)", funnel=True),
         "rec_tau": number("> 0", "s", funnel=True),
         "aw": number("in [0, 1]", note="saturation compensation: 1 = on, 0 = off (the print)"),
+        "adapt_gate": number("in [0, 1]", note="adaptation only inside (1 - rec_eps)·F_i: 1 = on, 0 = off"),
+        "brake": number("in [0, 1]", funnel=True,
+                        note="share of u_max the braking curve beyond the funnel uses; 0 = off"),
+        "ref_ff": choice(REF_FF, doc="reference feed-forward: ctd = through the CTDs (the print), exact = the "
+                                     "reference's own derivatives"),
     },
     SensorSpec: {
         "encoder_counts_load": integer("in [0, 2147483647]", "counts/rev", note="0 = exact"),

@@ -44,6 +44,9 @@ class DSCSpec:
     rec_eps: float = 0.1  # funnel recovery margin ε
     rec_tau: float = 0.2  # s, funnel recovery relaxation time τ
     aw: float = 1.0  # saturation compensation (docs/derivation.md §4b): 1 = on, 0 = off (the print)
+    adapt_gate: float = 0.0  # adaptation only inside (1 − ε)·F_i (derivation §4d): 1 = on, 0 = off (the print)
+    brake: float = 0.0  # share of u_max/(J_m + J_l) of the braking curve beyond the funnel (§4f); 0 = off (the print)
+    ref_ff: str = "ctd"  # reference feed-forward (docs/derivation.md §4e): "ctd" (the print) or "exact"
 
 
 @dataclasses.dataclass(frozen=True)

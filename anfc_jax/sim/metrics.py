@@ -111,6 +111,75 @@ def acc_finish(a: Acc, diverged) -> dict:
     }
 
 
+class DemandAcc(NamedTuple):
+    """Over-limit statistics (``SimConfig.demand``): samples whose rigid-body demand exceeds u_max."""
+
+    n_over: jnp.ndarray  # samples with u_req(t) > u_max
+    t_over_first: jnp.ndarray  # s, first such sample (inf: none)
+    t_over_last: jnp.ndarray  # s, last such sample (−inf: none)
+    max_during: jnp.ndarray  # rad, max|e1| over the live samples from the first to the latest over-limit sample
+    max_since: jnp.ndarray  # rad, max|e1| over the live samples after the latest over-limit sample
+    t_viol_last: jnp.ndarray  # s, last sample with |e1| >= F1 or diverged (−inf: none)
+    t_last: jnp.ndarray  # s, the latest sample seen
+
+
+def demand_init(dtype) -> DemandAcc:
+    z = jnp.zeros((), dtype)
+    inf = jnp.array(jnp.inf, dtype)
+    return DemandAcc(z, inf, -inf, z, z, -inf, -inf)
+
+
+def demand_of(xd_dot, xd_ddot, plant):
+    """u_req(t) = |(J_m + J_l)·ẍ_d + (b_m + b_l)·ẋ_d| + F_c,m + F_c,l (N·m), the rigid-body torque the
+    reference asks of the truth plant at t (``experiments.feasibility``'s peak is its maximum)."""
+    return (jnp.abs((plant.J_m + plant.J_l) * xd_ddot + (plant.b_m + plant.b_l) * xd_dot)
+            + (plant.Fc_m + plant.Fc_l))
+
+
+def demand_update(d: DemandAcc, t, e1, viol1, over, diverged) -> DemandAcc:
+    """Add sample t: ``over`` = its demand exceeds u_max, ``viol1`` = |e1| >= F1 (a diverged sample is a
+    violation, and its error is not live, as in ``acc_update``)."""
+    ae = (~diverged).astype(e1.dtype) * jnp.abs(e1)
+    started = d.n_over > 0
+    during = jnp.where(over, jnp.maximum(jnp.maximum(d.max_during, jnp.where(started, d.max_since, 0.0)), ae),
+                       d.max_during)
+    return DemandAcc(
+        n_over=d.n_over + over.astype(e1.dtype),
+        t_over_first=jnp.where(over & ~started, t, d.t_over_first),
+        t_over_last=jnp.where(over, t, d.t_over_last),
+        max_during=during,
+        max_since=jnp.where(over, 0.0, jnp.maximum(d.max_since, ae)),
+        t_viol_last=jnp.where(viol1 | diverged, t, d.t_viol_last),
+        t_last=t,
+    )
+
+
+def demand_finish(d: DemandAcc, h) -> dict:
+    """The over-limit metrics (NaN where the run has no over-limit sample):
+
+    - ``demand_share``: share of samples whose demand exceeds u_max;
+    - ``t_over_first``, ``t_over_last`` (s): first and last such sample;
+    - ``max_abs_e1_over`` (rad): max|e1| from the first to the last over-limit sample;
+    - ``max_abs_e1_post`` (rad): max|e1| after the last one (NaN if it is the run's last sample);
+    - ``t_reenter_f1`` (s): from the last over-limit sample to the first sample from which |e1| < F1
+      holds to the end of the run: 0 if the error is inside F1 from there on, inf if the run ends
+      outside F1 (or diverged).
+    """
+    some = d.n_over > 0
+    n = jnp.round((d.t_last + h) / h)
+    nan = jnp.nan
+    back = jnp.maximum(d.t_viol_last + h - d.t_over_last, 0.0)
+    never = d.t_viol_last >= d.t_last
+    return {
+        "demand_share": d.n_over / jnp.maximum(n, 1.0),
+        "t_over_first": jnp.where(some, d.t_over_first, nan),
+        "t_over_last": jnp.where(some, d.t_over_last, nan),
+        "max_abs_e1_over": jnp.where(some, d.max_during, nan),
+        "max_abs_e1_post": jnp.where(some & (d.t_over_last < d.t_last), d.max_since, nan),
+        "t_reenter_f1": jnp.where(some, jnp.where(never, jnp.inf, back), nan),
+    }
+
+
 def to_python(metrics: dict) -> dict:
     """Metric dict of one run as JSON-ready Python values (NaN and inf -> None)."""
     out = {}

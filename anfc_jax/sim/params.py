@@ -85,6 +85,9 @@ class DSCParams(NamedTuple):
     esn: ESNParams
     model: ModelParams
     aw: float = 1.0  # saturation compensation (docs/derivation.md §4b): 1 = on, 0 = off (the print)
+    adapt_gate: float = 0.0  # adaptation only inside (1 − ε)·F_i (§4d): 1 = on, 0 = off (the print)
+    brake: float = 0.0  # share of u_max/(J_m + J_l) of the braking curve beyond the funnel (§4f); 0 = off (the print)
+    ff: float = 0.0  # reference feed-forward (§4e): 0 = through the CTDs ("ctd", the print), 1 = exact ("exact")
 
 
 class PIDParams(NamedTuple):
@@ -111,6 +114,7 @@ class FunnelParams(NamedTuple):
 
 
 GAIN_FORMS = ("paper", "derived")
+REF_FF = ("ctd", "exact")  # the DSC law's reference feed-forward (params.ff = 0 or 1)
 
 
 class PlantStructure(NamedTuple):
@@ -153,6 +157,10 @@ class SimConfig:
     # narrows it from concrete DSC params); None: m is read from the params (traced, differentiable)
     model_damping: bool = True  # the DSC law has the [model] c_s terms (rollout() drops them when every
     # concrete model c_s is 0; traced values keep them, and c_s = 0 then adds an exact 0)
+    ref_ff: Optional[str] = None  # "ctd" or "exact": the DSC law's reference feed-forward known in every run
+    # (rollout() narrows it from concrete params.ff); None: read from params.ff (traced, both terms compiled)
+    demand: bool = False  # the loop evaluates the rigid-body torque demand of the reference at every sample
+    # and adds the over-limit metrics (metrics.demand_*; `anfc compare --demand`)
 
     @property
     def n_steps(self) -> int:

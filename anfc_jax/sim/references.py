@@ -6,8 +6,11 @@ families batch in one ``vmap``:
     x_d(t) = offset + w(t)·[Σ_k A_k sin(2π f_k t + φ_k) + A_c sin(2π(f0 t + (f1 − f0) t²/(2 T_c)))]
              + Σ_j Δ_j·s((t − t_j)/D_j)
 
-w(t) = (1 − cos(π t/T_r))/2 for t < T_r, else 1, is the smooth ramp-in of SPEC §7 (T_r = 0:
-raw form); s is the quintic smoothstep (zero speed and acceleration at both ends).
+w(t) = 35σ⁴ − 84σ⁵ + 70σ⁶ − 20σ⁷ with σ = t/T_r for t < T_r, else 1, is the ramp-in of SPEC §7
+(T_r = 0: raw form): the 7th-order smoothstep, whose first three derivatives vanish at both ends,
+so ẍ_d (which the DSC law and the feed-forwards use) and its derivative are continuous at T_r
+(the cosine blend (1 − cos(πt/T_r))/2 first used is only C¹: ẍ_d jumped at T_r and every controller
+kicked the torque there); s is the quintic smoothstep (zero speed and acceleration at both ends).
 """
 from __future__ import annotations
 
@@ -130,42 +133,68 @@ def split(ref: RefParams) -> "SplitRef":
                  split(ref.move_t0), split(ref.move_dur), split(ref.move_dx), ref.offset, ref.ramp)
 
 
-def split_value_and_derivative(r: SplitRef, t, chirp: bool = True):
-    """(x_d(t), ẋ_d(t)) with the derivative written out by hand (checked against jax.jvp in
-    the tests), term by term: a sum over the padded sine/move axis is a reduction the CPU
-    backend does not vectorise over a batch (≈ 3× slower in the scanned loop).
+def split_value_and_derivative(r: SplitRef, t, chirp: bool = True, order: int = 1):
+    """(x_d(t), ẋ_d(t)), or with ``order=2`` (x_d(t), ẋ_d(t), ẍ_d(t)), the derivatives written out
+    by hand (checked against jax.jvp in the tests), term by term: a sum over the padded sine/move
+    axis is a reduction the CPU backend does not vectorise over a batch (≈ 3× slower in the
+    scanned loop). ``order`` is static; the first two values do not depend on it.
 
     ``chirp=False`` (static) leaves the chirp term out: only for references whose chirp
     amplitude is 0 in every run, where the term adds exactly 0 (``rollout.narrow`` decides)."""
-    osc = dosc = moves = dmoves = 0.0
+    if order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, got {order!r}")
+    second = order == 2
+    osc = dosc = ddosc = moves = dmoves = ddmoves = 0.0
     for amp, w, ph in zip(r.amp, r.w, r.phase):
         arg = w * t + ph
-        osc = osc + amp * jnp.sin(arg)
+        s_arg = jnp.sin(arg)
+        osc = osc + amp * s_arg
         dosc = dosc + amp * (jnp.cos(arg) * w)
+        if second:
+            ddosc = ddosc - amp * (s_arg * (w * w))
     if chirp:
         two_pi = 2.0 * jnp.pi
         kt = r.chirp_k * t
         arg = two_pi * (r.chirp_f0 * t + kt * t)
-        osc = osc + r.chirp_amp * jnp.sin(arg)
-        dosc = dosc + r.chirp_amp * (jnp.cos(arg) * (two_pi * (r.chirp_f0 + (kt + kt))))
+        s_arg, c_arg = jnp.sin(arg), jnp.cos(arg)
+        darg = two_pi * (r.chirp_f0 + (kt + kt))
+        osc = osc + r.chirp_amp * s_arg
+        dosc = dosc + r.chirp_amp * (c_arg * darg)
+        if second:
+            ddosc = ddosc + r.chirp_amp * (c_arg * (2.0 * two_pi * r.chirp_k) - s_arg * (darg * darg))
     for t0, dur, dx in zip(r.move_t0, r.move_dur, r.move_dx):
         u = (t - t0) / dur
         sm = jnp.clip(u, 0.0, 1.0)
         inside = (u > 0.0) & (u < 1.0)
         moves = moves + dx * (sm * sm * sm * (10.0 + sm * (-15.0 + 6.0 * sm)))
         dmoves = dmoves + dx * jnp.where(inside, 30.0 * (sm * sm) * ((1.0 - sm) * (1.0 - sm)) / dur, 0.0)
+        if second:
+            ddmoves = ddmoves + dx * jnp.where(inside, 60.0 * sm * (1.0 - sm) * (1.0 - 2.0 * sm) / (dur * dur), 0.0)
     T_r = r.ramp
     safe = jnp.where(T_r > 0, T_r, 1.0)
     on = t < T_r
-    x = jnp.pi * t / safe
-    ramp = jnp.where(on, 0.5 * (1.0 - jnp.cos(x)), 1.0)
-    dramp = jnp.where(on, 0.5 * (jnp.sin(x) * (jnp.pi / safe)), 0.0)
-    return r.offset + ramp * osc + moves, dramp * osc + ramp * dosc + dmoves
+    s = t / safe
+    s2 = s * s
+    q = s * (1.0 - s)  # σ(1 − σ)
+    # w = 35σ⁴ − 84σ⁵ + 70σ⁶ − 20σ⁷, w' = 140σ³(1 − σ)³/T_r, w'' = 420σ²(1 − σ)²(1 − 2σ)/T_r²  (σ = t/T_r)
+    ramp = jnp.where(on, s2 * s2 * (35.0 + s * (-84.0 + s * (70.0 - 20.0 * s))), 1.0)
+    dramp = jnp.where(on, 140.0 * (q * q * q) / safe, 0.0)
+    x = r.offset + ramp * osc + moves
+    xdot = dramp * osc + ramp * dosc + dmoves
+    if not second:
+        return x, xdot
+    ddramp = jnp.where(on, 420.0 * (q * q) * (1.0 - 2.0 * s) / (safe * safe), 0.0)
+    return x, xdot, ddramp * osc + 2.0 * (dramp * dosc) + ramp * ddosc + ddmoves
 
 
 def value_and_derivative(ref: RefParams, t):
     """(x_d(t), ẋ_d(t)), both exact."""
     return split_value_and_derivative(split(ref), t)
+
+
+def value_and_derivatives(ref: RefParams, t):
+    """(x_d(t), ẋ_d(t), ẍ_d(t)), all exact."""
+    return split_value_and_derivative(split(ref), t, order=2)
 
 
 def value(ref: RefParams, t):

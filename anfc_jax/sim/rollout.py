@@ -30,7 +30,7 @@ from . import ctd as ctd_mod, funnel, metrics, plant as plant_mod, references, s
 from . import controllers
 from .controllers import Measurement
 from .controllers.dsc import dsc_initial_errors
-from .params import GENERIC, FunnelParams, PlantParams, SimConfig
+from .params import GENERIC, REF_FF, FunnelParams, PlantParams, SimConfig
 
 
 class Record(NamedTuple):
@@ -74,7 +74,7 @@ class LoopCarry(NamedTuple):
     xs: tuple  # plant state (x1, x2, x3, x4) at t_k
     cs: Any  # controller state, split by its registry entry
     div: Any  # bool, diverged at or before t_k
-    ref: tuple  # (x_d, ẋ_d) at t_k
+    ref: tuple  # (x_d, ẋ_d) at t_k, and ẍ_d where ``reference_order`` is 2
     dist: Any  # plant disturbances over [t_k, t_k+1]
     sens: Any = None  # sensor memory (speed estimator, torque delay line); None: ideal sensor
 
@@ -93,6 +93,13 @@ class StepOut(NamedTuple):
     div: Any  # diverged at or before t_k
     div_new: Any  # diverged at or before t_k+1
     x_meas: Any = None  # (4,) measured state at t_k (None: ideal sensor)
+    xd_ddot: Any = None  # ẍ_d(t_k) (None: not computed, see ``reference_order``)
+
+
+def reference_order(controller, cfg: SimConfig) -> int:
+    """2 if the loop needs ẍ_d (a DSC law whose feed-forward is not "ctd", or ``cfg.demand``), else 1."""
+    ctrl = controllers.get(controller)
+    return 2 if cfg.demand or (ctrl.dsc and cfg.ref_ff != "ctd") else 1
 
 
 def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0, sensor=None):
@@ -117,28 +124,33 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
 
     t0 = jnp.zeros((), dtype)
     ref_c = references.split(ref)
-    ref_at = lambda t: references.split_value_and_derivative(ref_c, t, cfg.chirp)
-    xd0, xdd0 = ref_at(t0)
+    order = reference_order(ctrl, cfg)  # ẍ_d only where the law's feed-forward or the demand metrics use it
+    ref_at = lambda t: references.split_value_and_derivative(ref_c, t, cfg.chirp, order)
+    r0 = ref_at(t0)
+    xd0, xdd0 = r0[0], r0[1]
+    xd2_0 = r0[2] if order == 2 else None
     sens0, fx, xm0 = None, None, x0
     if sens_on:
         fx = sensor_mod.fixed(scfg, sensor, h)  # loop invariants: noise key, filter/observer gains
         sens0 = sensor_mod.init(scfg, sensor, x0, h)
         xm0 = sensor_mod.measure(scfg, sensor, sens0, x0, 0, h, fx)[0]
-    cstate0 = ctrl.init(params, Measurement(t0, xm0, xd0, xdd0, plant.u_max), cfg)
-    carry0 = LoopCarry(plant_mod.unstack(x0), ctrl.split(cstate0), jnp.zeros((), bool), (xd0, xdd0),
+    cstate0 = ctrl.init(params, Measurement(t0, xm0, xd0, xdd0, plant.u_max, xd2_0), cfg)
+    carry0 = LoopCarry(plant_mod.unstack(x0), ctrl.split(cstate0), jnp.zeros((), bool), r0,
                        dist_at(t0), sens0)
 
     def step(p, carry: LoopCarry, k):
         # x_d(t_k) and the plant disturbances over [t_k, t_k+1] arrive in the carry, computed
         # by the previous sample: a carried value is materialised once, where a value computed
         # here is copied by XLA into every fusion that reads it (the sines once per run)
-        xs, css, div, (xd, xd_dot), dist, sens = carry
+        xs, css, div, rk, dist, sens = carry
+        xd, xd_dot = rk[0], rk[1]
+        xd_ddot = rk[2] if order == 2 else None
         x, cs = jnp.stack(xs, axis=-1), ctrl.join(css)
         t = k.astype(dtype) * h
         xm = None
         if sens_on:
             xm, sens_new = sensor_mod.measure(scfg, sensor, sens, x, k, h, fx)
-        meas = Measurement(t, x if xm is None else xm, xd, xd_dot, plant.u_max)
+        meas = Measurement(t, x if xm is None else xm, xd, xd_dot, plant.u_max, xd_ddot)
         cs_new, u_cmd, info = ctrl.step(p, cs, meas, cfg)
         e = info.e
         u_act = u_cmd
@@ -162,7 +174,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
         # a frozen (diverged) loop reports its last good values, never NaN or inf
         fin = lambda v: jnp.where(jnp.isfinite(v), v, 0.0)
         return nxt, StepOut(t, x, xd, xd_dot, fin(u), fin(u_cmd), fin(e), fin(info.wnorm), div, div_new,
-                            None if xm is None else fin(xm))
+                            None if xm is None else fin(xm), xd_ddot)
 
     return carry0, step
 
@@ -172,21 +184,29 @@ def _scan_rollout(controller, cfg: SimConfig, params, plant: PlantParams, ref,
     carry0, step = closed_loop(controller, cfg, params, plant, ref, x0, sensor)
 
     def body(carry, k):
-        lc, acc = carry
+        lc, acc, dem = carry
         lc, o = step(params, lc, k)
         F = funnel.boundary(o.t, spec.phi0, spec.phiinf, spec.a).F
         viol, depth = funnel.violation(o.e, F)
         acc = metrics.acc_update(acc, o.t, o.t >= cfg.transient, o.e, viol, depth, o.u, o.div_new, cfg.h,
                                   plant.u_max)
+        if cfg.demand:
+            over = metrics.demand_of(o.xd_dot, o.xd_ddot, plant) > plant.u_max
+            dem = metrics.demand_update(dem, o.t, o.e[0], viol[0], over, o.div_new)
         rec = Record(o.t, o.x, o.xd, o.xd_dot, o.u, o.u_cmd, o.e, F, viol, o.wnorm, o.div,
                      o.x_meas) if cfg.record else None
-        return (lc, acc), rec
+        return (lc, acc, dem), rec
 
     if cfg.remat:
         body = jax.checkpoint(body)
-    (lc, acc), rec = jax.lax.scan(body, (carry0, metrics.acc_init(jnp.result_type(x0))),
-                                  jnp.arange(cfg.n_steps), unroll=cfg.unroll)
-    return Result(rec, metrics.acc_finish(acc, lc.div), lc.div, jnp.stack(lc.xs, axis=-1))
+    dtype = jnp.result_type(x0)
+    dem0 = metrics.demand_init(dtype) if cfg.demand else None
+    (lc, acc, dem), rec = jax.lax.scan(body, (carry0, metrics.acc_init(dtype), dem0),
+                                       jnp.arange(cfg.n_steps), unroll=cfg.unroll)
+    out = metrics.acc_finish(acc, lc.div)
+    if cfg.demand:
+        out.update(metrics.demand_finish(dem, cfg.h))
+    return Result(rec, out, lc.div, jnp.stack(lc.xs, axis=-1))
 
 
 @functools.lru_cache(maxsize=64)
@@ -237,6 +257,11 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None) -> 
         cfg = cfg.replace(chirp=False)
     if cfg.ctd_m is None and _all_equal(getattr(params, "m", None), ctd_mod.SQRT_CHAIN_M):
         cfg = cfg.replace(ctd_m=ctd_mod.SQRT_CHAIN_M)
+    if cfg.ref_ff is None:
+        ff = getattr(params, "ff", None)
+        for value, mode in zip((0.0, 1.0), REF_FF):
+            if _all_equal(ff, value):
+                cfg = cfg.replace(ref_ff=mode)
     return cfg
 
 
@@ -296,8 +321,8 @@ def check_initial_errors(params, ref, cfg: SimConfig, x0=None, where: str = "anf
     """Raise ValueError if some |e_i(0)| >= F_i(0) for the ANFC law (the funnel must contain e(0))."""
     x0 = np.zeros(4) if x0 is None else np.asarray(x0, dtype=float)
     t0 = jnp.zeros(())
-    xd0, xdd0 = references.value_and_derivative(ref, t0)
-    e0 = np.asarray(dsc_initial_errors(params, Measurement(t0, jnp.asarray(x0), xd0, xdd0, jnp.inf), cfg))
+    xd0, xdd0, xd2_0 = references.value_and_derivatives(ref, t0)
+    e0 = np.asarray(dsc_initial_errors(params, Measurement(t0, jnp.asarray(x0), xd0, xdd0, jnp.inf, xd2_0), cfg))
     F0 = np.asarray(params.phi0) + np.asarray(params.phiinf)
     for i in range(4):
         if not abs(e0[i]) < F0[i]:

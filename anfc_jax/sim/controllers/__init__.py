@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from ..esn import make_esn
-from ..params import DSCParams
+from ..params import REF_FF, DSCParams
 from . import dsc, pid
 from .base import Controller, Info, Measurement
 
@@ -61,7 +61,8 @@ def dsc_params(preset, which: str) -> DSCParams:
         k=np.array(s.k, float), lam=np.array(s.lam, float), m=np.array(s.m, float),
         phi0=np.array(f.phi0, float), phiinf=np.array(f.phiinf, float), a=np.array(f.a, float),
         gamma=np.array(s.gamma, float), sigma=np.array(s.sigma, float),
-        rec_eps=float(f.rec_eps), rec_tau=float(f.rec_tau), aw=float(s.aw),
+        rec_eps=float(f.rec_eps), rec_tau=float(f.rec_tau), aw=float(s.aw), adapt_gate=float(s.adapt_gate),
+        brake=float(f.brake), ff=float(REF_FF.index(s.ref_ff)),
         esn=make_esn(e.n, e.seed, e.rho, e.input_gain, e.input_scale, e.C, e.leak), model=preset.model)
 
 

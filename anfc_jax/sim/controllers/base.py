@@ -17,6 +17,7 @@ class Measurement(NamedTuple):
     xd: Any  # rad, reference
     xd_dot: Any  # rad/s, exact reference derivative
     u_max: Any  # N·m, actuator limit (for anti-windup)
+    xd_ddot: Any = None  # rad/s², exact second reference derivative (None: not computed by the loop)
 
 
 class Info(NamedTuple):

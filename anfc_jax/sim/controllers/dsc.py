@@ -23,21 +23,46 @@ class DSCState(NamedTuple):
 class _Law(NamedTuple):
     u: Any
     e: Any  # (4,)
-    alphas: Any  # (4,) CTD inputs (x_d, α1, α2, α3)
-    g2: Any  # adaptation drive of Ŵ1: ξ2(1+|z2|)z2 at the compensated error (ANC: ē2)
+    alphas: Any  # (4,) CTD inputs (x_d, α1, α2, α3; with the exact feed-forward v1 instead of α1)
+    g2: Any  # adaptation drive of Ŵ1: ξ2(1+|z2|)z2 at the compensated error (ANC: ē2), gated (§4d)
     g4: Any
     beta: Any  # (4,)
     c: Any  # (4,) 1/s, small-signal gain of each surface (decay rate of χ_i)
 
 
+def ff_mode(p: DSCParams, cfg: SimConfig) -> str:
+    """The reference feed-forward the law compiles: "ctd", "exact", or "blend" (params.ff traced)."""
+    return cfg.ref_ff if cfg.ref_ff is not None else "blend"
+
+
 def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig, funnel_on: bool) -> _Law:
-    """The resolved DSC law of SPEC §4 for one sample; the adaptation drives use ē_i = e_i − χ_i (§4b)."""
+    """The resolved DSC law of SPEC §4 for one sample; the adaptation drives use ē_i = e_i − χ_i (§4b),
+    and, with ``adapt_gate``, only inside (1 − ε)·F_i (§4d)."""
     x1, x2, x3, x4 = meas.x[0], meas.x[1], meas.x[2], meas.x[3]
     mdl = p.model
+    fe = funnel.boundary(meas.t, p.phi0, p.phiinf, p.a)  # ANC: only the gate's region (ANFC's funnels)
     if funnel_on:
-        fe = funnel.boundary(meas.t, p.phi0, p.phiinf, p.a)
         decay = jnp.exp(-cfg.h / p.rec_tau)
     betas, gains = [], []
+
+    def gate(i, ebar):
+        """1 inside |ē_i| <= (1 − ε)·F_i (nominal F_i), falling linearly to 0 at |ē_i| = F_i (§4d);
+        exactly 1 with adapt_gate = 0."""
+        F = fe.F[i]
+        inside = jnp.clip((F - jnp.abs(ebar)) / (p.rec_eps * F), 0.0, 1.0)
+        return 1.0 - p.adapt_gate * (1.0 - inside)
+
+    def braking(e, c):
+        """V(|e|) = √(2a|e| − (a/c)²) beyond the knee |e| > a/c² (0 below): the load-speed correction of a
+        proximate time-optimal law, tangent to c·|e| at the knee, whose braking a is the share ``brake``
+        of u_max left by the reference's own rigid-body demand, over J_m + J_l of the model (§4f)."""
+        J = mdl.J_m + mdl.J_l
+        u_ref = jnp.abs(J * xdd_ref + (mdl.b_m + mdl.b_l) * meas.xd_dot)
+        a = jnp.maximum(p.brake * jnp.where(jnp.isfinite(meas.u_max), meas.u_max, 0.0) - u_ref, 0.0) / J
+        ae = jnp.abs(e)
+        on = (a > 0) & (ae > a / (c * c))
+        arg = jnp.where(on, 2.0 * a * ae - (a / c) ** 2, 1.0)  # > (a/c)² where on; 1 elsewhere (finite gradient)
+        return jnp.where(on, jnp.sqrt(arg), 0.0)
 
     def surface(i, e):
         """(v_i, adaptation drive) such that ż_i = ξ_i·w_i (funnel) or ė_i = −k_i e_i (ANC)."""
@@ -45,7 +70,7 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         if not funnel_on:
             betas.append(jnp.zeros_like(e))
             gains.append(p.k[i] + jnp.zeros_like(e))
-            return -p.k[i] * e, ebar
+            return -p.k[i] * e, ebar * gate(i, ebar)
         F, Fdot = fe.F[i], fe.Fdot[i]
         b = funnel.widen(beta[i], e, F, p.rec_eps, decay) if cfg.recovery else jnp.zeros_like(e)
         betas.append(b)
@@ -55,14 +80,36 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         one_z = 1.0 + jnp.abs(z)
         zb, xib = funnel.transform(ebar, F + b, p.rec_eps)
         gains.append(((p.k[i] / (F + b) if paper else p.k[i]) - Fdot) / (F + b))
-        return (z * Fdot + w) / one_z, xib * (1.0 + jnp.abs(zb)) * zb
+        v = (z * Fdot + w) / one_z
+        if i == 0:  # beyond the funnel the braking curve is the floor of the bounded funnel law (§4f)
+            V = braking(e, ((p.k[0] / F if paper else p.k[0]) - Fdot) / F)  # at the nominal small-signal gain
+            v = jnp.where((jnp.abs(e) > (1.0 - p.rec_eps) * F) & (V > jnp.abs(v)), -jnp.sign(e) * V, v)
+        return v, xib * (1.0 + jnp.abs(zb)) * zb * gate(i, ebar)
 
+    # reference feed-forward (§4e): "ctd" takes ẋ_d from the first CTD and α̇1 (ẍ_d included) from
+    # the second; "exact" takes ẋ_d and ẍ_d from the reference, the second CTD differentiates v1 only
+    mode = ff_mode(p, cfg)
+    if mode != "ctd" and meas.xd_ddot is None:
+        raise ValueError(f"the {mode!r} reference feed-forward needs ẍ_d in the Measurement (rollout computes it "
+                         "where SimConfig.ref_ff is not 'ctd')")
+    # the reference acceleration of the braking budget: exact where the loop has it, else the CTD's α̇1
+    xdd_ref = ups[1] if meas.xd_ddot is None else meas.xd_ddot
     e1 = x1 - meas.xd
     v1, _ = surface(0, e1)
-    a1 = ups[0] + v1
+    if mode == "ctd":
+        a1 = ups[0] + v1
+        in2, dup2 = a1, ups[1]
+    elif mode == "exact":
+        a1 = meas.xd_dot + v1
+        # v1 as a1 − ẋ_d: the second CTD's input is then a sum as in "ctd" (a product fed straight into the
+        # CTD may be contracted into an FMA there, a few ulp that the CTD's |δ|^m amplifies)
+        in2, dup2 = a1 - meas.xd_dot, meas.xd_ddot + ups[1]
+    else:  # traced ff in {0, 1}: both (ff = 0 gives the "ctd" bits)
+        a1 = (ups[0] + p.ff * (meas.xd_dot - ups[0])) + v1
+        in2, dup2 = a1 - p.ff * meas.xd_dot, ups[1] + p.ff * meas.xd_ddot
     e2 = x2 - a1
     v2, g2 = surface(1, e2)
-    a2 = x1 + (mdl.J_l / mdl.k) * (v2 + ups[1] - esn.dot(W[0], Phi)) + (mdl.b_l / mdl.k) * x2
+    a2 = x1 + (mdl.J_l / mdl.k) * (v2 + dup2 - esn.dot(W[0], Phi)) + (mdl.b_l / mdl.k) * x2
     if cfg.model_damping:  # the model's shaft damping (static: rollout() drops it where every c_s is 0)
         a2 = a2 - (mdl.c_s / mdl.k) * (x4 - x2)
     e3 = x3 - a2
@@ -73,7 +120,7 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
     u = mdl.J_m * (v4 + ups[3] - esn.dot(W[1], Phi)) + mdl.b_m * x4 + mdl.k * (x3 - x1)
     if cfg.model_damping:
         u = u + mdl.c_s * (x4 - x2)
-    return _Law(u, jnp.stack([e1, e2, e3, e4]), jnp.stack([meas.xd, a1, a2, a3]), g2, g4,
+    return _Law(u, jnp.stack([e1, e2, e3, e4]), jnp.stack([meas.xd, in2, a2, a3]), g2, g4,
                 jnp.stack(betas), jnp.stack(gains))
 
 
