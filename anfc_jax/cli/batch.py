@@ -29,6 +29,16 @@ def _csv_list(allowed, what):
     return parse
 
 
+def _demands(s: str) -> tuple:
+    out = []
+    for x in (x.strip() for x in s.split(",")):
+        try:
+            out.append(float(x))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {x!r} (give D or D1,D2,... with D > 0)") from None
+    return tuple(out)
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="results folder (created)")
     p.add_argument("--chunk", type=int, default=None,
@@ -60,6 +70,11 @@ def register(subparsers) -> None:
     c.add_argument("--transient", type=float, default=None, help="s, start of the *_after metrics")
     c.add_argument("--ramp", type=float, default=None, help="s, reference ramp-in (default: preset's; 0 = raw)")
     c.add_argument("--worst", type=int, default=3, help="worst runs per controller to plot (default 3)")
+    c.add_argument("--demand", type=_demands, default=(), metavar="D[,D...]",
+                   help="torque demands: scale each reference so that its rigid-body demand u_req is D·u_max, "
+                        "once per D (N cases per D); adds the over-limit metrics, demand.json and demand_e1.png")
+    c.add_argument("--div-error", type=float, default=None, metavar="RAD",
+                   help="|e1| at which a run counts as diverged (default: the ANFC preset's sim.div_error; inf = none)")
     _common(c)
     c.set_defaults(func=cmd_compare)
 
@@ -89,10 +104,12 @@ def cmd_compare(args) -> int:
     cfg = compare.CompareConfig(
         n=args.n, presets=(args.preset_anfc, args.preset_anc, args.preset_pid),
         families=tuple(args.families), plants=tuple(args.plants), variation_pct=args.plant_variation,
-        seed=args.seed, horizon=args.horizon, transient=args.transient, ramp=args.ramp, dtype=args.dtype)
+        seed=args.seed, horizon=args.horizon, transient=args.transient, ramp=args.ramp, dtype=args.dtype,
+        demand=args.demand, div_error=args.div_error)
     r = compare.resolve(cfg)
-    chunk = batch.prepare(args.out, "compare", compare.config_dict(r), args.chunk, cfg.n, args.resume)
-    _log(f"anfc compare: N={cfg.n}, 3 controllers, chunk {chunk}, horizon {r.horizon:g} s, "
+    chunk = batch.prepare(args.out, "compare", compare.config_dict(r), args.chunk, r.n_cases, args.resume)
+    per = f" × {len(cfg.demand)} demands" if cfg.demand else ""
+    _log(f"anfc compare: N={cfg.n}{per}, 3 controllers, chunk {chunk}, horizon {r.horizon:g} s, "
          f"{args.dtype}, {distributed.describe()}")
     return _run_and_write(args, compare.study(r), chunk, lambda rows: compare.markdown_table(
         compare.write_outputs(r, rows, args.out, worst_k=args.worst, figures=not args.no_figures)))

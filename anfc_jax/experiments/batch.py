@@ -21,7 +21,8 @@ import numpy as np
 from . import storage
 from .engine import (DEFAULT_MAX_CHUNK, LANES, Study, auto_chunk, chunk_cache, evaluate, n_devices,  # noqa: F401
                      record_runs, run_sensors, stack, tile)
-from .storage import METRIC_COLUMNS, fingerprint, merge, metric_rows, prepare, read_csv, rows_to_csv  # noqa: F401
+from .storage import (DEMAND_COLUMNS, METRIC_COLUMNS, fingerprint, merge, metric_rows, prepare, read_csv,  # noqa: F401
+                      rows_to_csv)
 
 
 def _done_runs(study: Study, chunk: int, n_chunks: int, todo: list) -> int:
@@ -34,7 +35,8 @@ def run_study(study: Study, out: str, chunk: int, progress: bool = True,
     """Evaluate every missing chunk, then merge all parts into ``out/runs.csv``; return the rows."""
     from tqdm import tqdm
 
-    columns = ("controller", *study.meta_columns, *METRIC_COLUMNS)
+    metric_columns = study.metric_columns or METRIC_COLUMNS
+    columns = ("controller", *study.meta_columns, *metric_columns)
     n_chunks = -(-study.n_cases // chunk)
     writer = jax.process_index() == 0
     if writer:
@@ -54,7 +56,8 @@ def run_study(study: Study, out: str, chunk: int, progress: bool = True,
             params, plant, ref = study.inputs(ctl, idx)
             m = evaluate(ctl, study.cfgs[ctl], params, plant, ref, study.spec, pad_to=chunk,
                          sensor=study.sensors(idx))
-            rows.extend({"controller": ctl, **md, **mr} for md, mr in zip(meta, metric_rows(m, phiinf1)))
+            rows.extend({"controller": ctl, **md, **mr}
+                        for md, mr in zip(meta, metric_rows(m, phiinf1, metric_columns)))
             bar.update(len(idx))
         if writer:
             storage.write_part(out, c, rows, columns)

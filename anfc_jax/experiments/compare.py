@@ -14,6 +14,7 @@ import dataclasses
 import os
 from typing import Optional, Sequence
 
+import jax
 import numpy as np
 
 from .. import __version__
@@ -42,6 +43,13 @@ class CompareConfig:
     transient: Optional[float] = None  # s; None = the preset's, capped at horizon/2
     ramp: Optional[float] = None  # s; None = the ANFC preset's ramp-in
     dtype: str = "float64"
+    demand: tuple = ()  # torque demands D: each of the n references scaled to u_req = D·u_max (() = off)
+    div_error: Optional[float] = None  # rad, the divergence rule's |e1| bound; None = the ANFC preset's (inf
+    # with demand: a lag of rad is what an infeasible reference forces, not a divergence)
+
+
+# the torque-demand axis (``--demand``): extra columns of every row
+DEMAND_META = ("demand", "ref_case", "rest_s")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +59,11 @@ class Resolved:
     sims: dict  # controller -> SimConfig
     horizon: float
     ramp: float
+
+    @property
+    def n_cases(self) -> int:
+        """Cases of the study: n references, each once per demand (case = demand index·n + reference)."""
+        return self.cfg.n * max(1, len(self.cfg.demand))
 
     @property
     def spec(self):
@@ -86,7 +99,28 @@ def resolve(c: CompareConfig) -> Resolved:
     ramp = float(loaded["anfc"].ramp if c.ramp is None else c.ramp)
     if not (np.isfinite(ramp) and ramp >= 0):
         raise ValueError(f"--ramp must be >= 0 (0 = raw references), got {ramp!r}")
+    check_demands(c.demand)
+    if c.demand and c.div_error is None:
+        # an infeasible reference leaves every controller rad behind (PID included): with --demand a run
+        # diverges when it leaves the state bound or a value is not finite; the lag is what it measures
+        c = dataclasses.replace(c, div_error=float("inf"))
+    if c.div_error is not None:
+        if isinstance(c.div_error, bool) or not isinstance(c.div_error, (int, float)) or not c.div_error > 0:
+            raise ValueError(f"--div-error must be a number > 0 (rad; inf = no |e1| bound), got {c.div_error!r}")
+        sims = {k: v.replace(div_error=float(c.div_error)) for k, v in sims.items()}
+    if c.demand:
+        sims = {k: v.replace(demand=True) for k, v in sims.items()}
     return Resolved(c, loaded, sims, horizon, ramp)
+
+
+def check_demands(demands) -> tuple:
+    """The torque demands of ``--demand``: distinct finite numbers > 0."""
+    for d in demands:
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not (np.isfinite(d) and d > 0):
+            raise ValueError(f"--demand must be numbers > 0 (multiples of u_max), got {d!r}")
+    if len(set(demands)) != len(demands):
+        raise ValueError(f"--demand: each demand at most once, got {list(demands)}")
+    return tuple(float(d) for d in demands)
 
 
 def load_presets(sources, label: str, horizon, transient, where: str):
@@ -114,7 +148,7 @@ def config_dict(r: Resolved) -> dict:
     c = r.cfg
     return {"version": __version__, "n": c.n, "families": list(c.families), "plants": list(c.plants),
             "variation_pct": c.variation_pct, "seed": c.seed, "horizon": r.horizon, "ramp": r.ramp,
-            "dtype": c.dtype,
+            "dtype": c.dtype, **({"demand": list(c.demand)} if c.demand else {}),
             "sims": {k: dataclasses.asdict(v) for k, v in r.sims.items()},
             "presets": {k: presets.to_dict(p) for k, p in r.loaded.items()},
             "bounds": _bounds(r.limits)}
@@ -128,17 +162,55 @@ def _bounds(lim: families.Limits) -> dict:
 
 
 def case_inputs(r: Resolved, idx):
-    """(stacked refs, stacked plants, meta rows) of case indices idx."""
+    """(stacked refs, stacked plants, meta rows) of case indices idx.
+
+    With ``--demand``, case c is reference c % n (its family, plant draw and random numbers those of
+    case c % n without the option) scaled to the demand D_(c // n) on its truth plant."""
     c = r.cfg
-    refs, fams = families.generate(idx, c.families, c.seed, r.horizon, r.ramp, r.limits)
-    plants, kinds = plant_draws.generate(idx, c.plants, r.base_plant, c.variation_pct, c.seed,
+    idx = np.asarray(idx, dtype=int)
+    base = idx % c.n if c.demand else idx
+    refs, fams = families.generate(base, c.families, c.seed, r.horizon, r.ramp, r.limits)
+    plants, kinds = plant_draws.generate(base, c.plants, r.base_plant, c.variation_pct, c.seed,
                                          r.horizon, n_families=len(c.families))
     stacked = plant_draws.stack(plants)
+    extra = [{} for _ in idx]
+    if c.demand:
+        d = np.array(c.demand)[idx // c.n]
+        refs = _scale_each(refs, stacked, r.horizon, d)
+        rest = rest_after(refs, r.horizon)
+        extra = [{"demand": float(dj), "ref_case": int(b), "rest_s": float(rj)} for dj, b, rj in zip(d, base, rest)]
     u_req = feasibility.required_torque(refs, stacked, r.horizon)
     meta = [{"case": int(i), "family": f, "plant_kind": k, **{name: float(getattr(p, name)) for name in PLANT_COLUMNS},
-             "u_req": float(u), "u_req_over_umax": float(u) / float(p.u_max)}
-            for i, f, k, p, u in zip(idx, fams, kinds, plants, u_req)]
+             "u_req": float(u), "u_req_over_umax": float(u) / float(p.u_max), **x}
+            for i, f, k, p, u, x in zip(idx, fams, kinds, plants, u_req, extra)]
     return refs, stacked, meta
+
+
+def _scale_each(refs, plants, horizon: float, demands):
+    """Each reference j scaled to demands[j] on plant j (one ``scale_to_demand`` per distinct demand)."""
+    out = refs
+    for d in np.unique(demands):
+        sel = np.nonzero(demands == d)[0]
+        take = lambda t: jax.tree_util.tree_map(lambda a: np.asarray(a)[sel], t)
+        scaled, _ = feasibility.scale_to_demand(take(refs), take(plants), horizon, float(d))
+        out = jax.tree_util.tree_map(lambda o, s: _put(o, sel, s), out, scaled)
+    return out
+
+
+def _put(a, sel, v):
+    a = np.array(a, dtype=float, copy=True)
+    a[sel] = v
+    return a
+
+
+def rest_after(refs, horizon: float) -> np.ndarray:
+    """Seconds of rest at the end of each reference (x_d constant from then on up to the horizon): the end
+    of its last move for a reference of moves only, 0 for one with sines or a chirp (never at rest)."""
+    amp = np.asarray(refs.amp, float)
+    osc = np.any(amp != 0, axis=-1) | (np.asarray(refs.chirp_amp, float) != 0)
+    dx = np.asarray(refs.move_dx, float)
+    end = np.where(dx != 0, np.asarray(refs.move_t0, float) + np.asarray(refs.move_dur, float), 0.0).max(axis=-1)
+    return np.where(osc, 0.0, np.maximum(horizon - end, 0.0))
 
 
 def study(r: Resolved) -> batch.Study:
@@ -148,9 +220,12 @@ def study(r: Resolved) -> batch.Study:
         refs, plants, _ = cached(idx)
         return batch.tile(r.loaded[ctl].params(ctl), len(idx)), plants, refs
 
-    return batch.Study(n_cases=r.cfg.n, controllers=CONTROLLERS, cfgs=r.sims, spec=r.spec,
-                       inputs=inputs, meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS,
-                       sensor=r.sensor)
+    demand = bool(r.cfg.demand)
+    return batch.Study(n_cases=r.n_cases, controllers=CONTROLLERS, cfgs=r.sims, spec=r.spec,
+                       inputs=inputs, meta=lambda idx: cached(idx)[2],
+                       meta_columns=META_COLUMNS + (DEMAND_META if demand else ()),
+                       sensor=r.sensor, noise_index=(lambda idx: np.asarray(idx) % r.cfg.n) if demand else None,
+                       metric_columns=batch.METRIC_COLUMNS + (batch.DEMAND_COLUMNS if demand else ()))
 
 
 # ------------------------------------------------------------------------------ tables
@@ -224,6 +299,34 @@ def summary_markdown(r: Resolved, summary: dict, by_family: dict, by_plant: dict
     return "\n".join(txt)
 
 
+DEMAND_TABLE = (("diverged", "diverged", "d"), ("lost_1rad", "max\\|e1\\| ≥ 1 rad or div.", "d"),
+                ("max_abs_e1_over_p50", "max\\|e1\\| while over p50 (rad)", ".4g"),
+                ("max_abs_e1_over_p95", "p95", ".4g"), ("max_abs_e1_over_max", "max", ".4g"),
+                ("max_abs_e1_post_p50", "max\\|e1\\| after p50 (rad)", ".4g"),
+                ("max_abs_e1_post_p95", "p95", ".4g"), ("max_abs_e1_post_max", "max", ".4g"),
+                ("t_reenter_f1_p50", "re-entry into F1 p50 (s)", ".3g"), ("t_reenter_f1_p95", "p95", ".3g"),
+                ("reenter_dwell_share", "back in F1 ≤ 1 s, dwelling runs", ".3f"), ("dwell_runs", "of", "d"),
+                ("reenter_tail_share", "back in F1 ≤ 1 s, runs with ≥ 1 s left", ".3f"), ("tail_runs", "of", "d"),
+                ("saturated_share_mean", "mean saturated share", ".3f"))
+
+
+def demand_markdown(r: Resolved, demand: dict) -> str:
+    """The torque-demand table: one row per demand and controller."""
+    lines = [f"## Torque demand (`--demand {','.join(f'{d:g}' for d in r.cfg.demand)}`)", "",
+             f"Each of the {r.cfg.n} references is scaled so that u_req = D·u_max on its truth plant. \"Over\": the "
+             f"samples from the first to the last whose rigid-body demand exceeds u_max; \"after\": the samples after "
+             f"the last one. Re-entry: time from the last over-limit sample until |e1| < F1 holds to the end "
+             f"(percentiles over the runs that get back). Dwelling runs: the reference is at rest for ≥ 1 s at the "
+             f"end. Divergence rule: |e1| ≥ {r.sims['anfc'].div_error:g} rad, |x| ≥ {r.sims['anfc'].div_bound:g} "
+             f"or a non-finite value. Figures over the non-diverged runs.", "",
+             "| D | controller | " + " | ".join(t[1] for t in DEMAND_TABLE) + " |",
+             "|" + "---|" * (len(DEMAND_TABLE) + 2)]
+    for d, per in demand.items():
+        for ctl, s in per.items():
+            lines.append(f"| {d} | {ctl.upper()} | " + " | ".join(fmt(s[k], f) for k, _, f in DEMAND_TABLE) + " |")
+    return "\n".join(lines)
+
+
 def worst_cases(rows: Sequence[dict], controller: str, k: int = 3) -> list[int]:
     """Case indices of the k worst runs of a controller (diverged first, then max|e1|)."""
     rs = [r for r in rows if r["controller"] == controller]
@@ -260,10 +363,19 @@ def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3,
     io.write_json(os.path.join(out, "breakdown.json"), {"family": by_family, "plant_kind": by_plant})
     io.write_text(os.path.join(out, "summary.csv"), batch.rows_to_csv(
         [{"controller": c, **s} for c, s in summary.items()], ("controller", *SUMMARY_KEYS)))
-    io.write_text(os.path.join(out, "summary.md"), summary_markdown(r, summary, by_family, by_plant, rows))
+    text = summary_markdown(r, summary, by_family, by_plant, rows)
+    demand = None
+    if r.cfg.demand:
+        demand = stats.demand_summary(rows, CONTROLLERS, r.horizon)
+        io.write_json(os.path.join(out, "demand.json"), demand)
+        text += "\n" + demand_markdown(r, demand) + "\n"
+    io.write_text(os.path.join(out, "summary.md"), text)
     if figures:
         compare_plots.cdf_figure(rows, CONTROLLERS, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
                                  os.path.join(out, "cdf_max_e1.png"), transient=r.sims["anfc"].transient)
         compare_plots.violation_figure(by_family, by_plant, os.path.join(out, "violation_rate.png"))
         compare_plots.worst_figure(_worst_traces(r, rows, worst_k), os.path.join(out, "worst_trajectories.png"))
+        if demand is not None:
+            compare_plots.demand_figure(demand, CONTROLLERS, os.path.join(out, "demand_e1.png"),
+                                        float(r.spec.phiinf[0]))
     return summary

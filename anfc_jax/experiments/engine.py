@@ -46,6 +46,7 @@ class Study:
     meta_columns: tuple
     sensor: Any = None  # SensorParams of every controller's sim.sensor (None: ideal sensors)
     noise_index: Optional[Callable] = None  # case indices -> run indices of the noise seeds (default: same)
+    metric_columns: tuple = ()  # per-run metric columns (() = storage.METRIC_COLUMNS)
 
     def sensors(self, idx):
         """Stacked SensorParams of cases ``idx`` (per-run noise seeds), or None."""

@@ -161,3 +161,37 @@ def line_figure(xname: str, xs, values: dict, label: str, path: str):
     fig.tight_layout()
     io.save_figure(fig, path)
     plt.close(fig)
+
+
+def demand_figure(demand: dict, controllers: Sequence[str], path: str, phiinf1: float) -> list:
+    """max|e1| against the torque demand D (``anfc compare --demand``): while the demand exceeds u_max
+    and after it, p50 (solid) and p95 (dashed) of each controller over its non-diverged runs; the
+    diverged count in the legend. Returns the lines drawn: (panel key, controller, D, p50, p95)."""
+    plt = _plt()
+    ds = [float(d) for d in demand]
+    fig, axes = plt.subplots(1, 2, figsize=(10.4, 3.8), dpi=100, squeeze=False, sharey=True)
+    lines = []
+    for ax, (key, title) in zip(axes[0], (("max_abs_e1_over", "while the demand exceeds u_max"),
+                                           ("max_abs_e1_post", "after the last over-limit sample"))):
+        for ctl in controllers:
+            per = [demand[d].get(ctl) for d in demand]
+            if not all(per):
+                continue
+            p50 = np.array([np.nan if s[f"{key}_p50"] is None else s[f"{key}_p50"] for s in per])
+            p95 = np.array([np.nan if s[f"{key}_p95"] is None else s[f"{key}_p95"] for s in per])
+            ndiv = ", ".join(str(s["diverged"]) for s in per)
+            ax.plot(ds, p50, "o-", color=COLORS.get(ctl), lw=1.6, label=f"{ctl.upper()} (diverged {ndiv})")
+            ax.plot(ds, p95, "s--", color=COLORS.get(ctl), lw=1.0)
+            lines.append((key, ctl, ds, p50, p95))
+        ax.axhline(phiinf1, color="k", ls=":", lw=0.8)
+        ax.text(ds[0], phiinf1, " φ∞1", fontsize=8, va="bottom")
+        ax.set_yscale("log")
+        ax.set_xlabel("torque demand D = u_req / u_max")
+        ax.set_title(title, fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("max|e1| (rad): p50 solid, p95 dashed")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+    return lines

@@ -107,3 +107,69 @@ def violation_rate_by(rows: Sequence[dict], controllers: Sequence[str], key: str
                 out[ctl][g] = summarize_columns({k: [r.get(k) for r in rs] for k in INPUTS if k in rs[0]})[
                     "violation_rate_runs"]
     return out
+
+
+# ------------------------------------------------------------------------------ the torque-demand axis
+
+DEMAND_KEYS = ("runs", "diverged", "lost_1rad", "max_abs_e1_over_p50", "max_abs_e1_over_p95", "max_abs_e1_over_max",
+               "max_abs_e1_post_p50", "max_abs_e1_post_p95", "max_abs_e1_post_max", "t_reenter_f1_p50",
+               "t_reenter_f1_p95", "t_reenter_f1_max", "dwell_runs", "reenter_dwell_share", "tail_runs",
+               "reenter_tail_share", "saturated_share_mean")
+REENTER_WINDOW = 1.0  # s: re-entry into F1 within this after the last over-limit sample counts (issue 19)
+
+
+def _pct(v, q):
+    v = v[np.isfinite(v)]
+    return float(np.percentile(v, q)) if v.size else None
+
+
+def demand_columns(cols: Mapping[str, Sequence], horizon: float, window: float = REENTER_WINDOW) -> dict:
+    """Statistics of the runs of one controller at one torque demand (``DEMAND_KEYS``).
+
+    ``lost_1rad``: runs with max|e1| >= 1 rad or diverged. Percentiles over the non-diverged runs.
+    ``t_reenter_f1`` percentiles over the non-diverged runs with an over-limit sample (inf, a run that
+    ends outside F1, counts in the share but not in the percentiles). ``reenter_dwell_share``: share of
+    the *dwelling* runs (the reference at rest for ``window`` s or longer at the end: ``rest_s``) that
+    are back inside F1 for good within ``window`` s of their last over-limit sample, a diverged run
+    failing; ``reenter_tail_share``: the same over every run with ``window`` s or more left after its
+    last over-limit sample (``tail_runs``), whatever the reference does there.
+    """
+    c = {k: _column(cols[k]) for k in ("diverged", "max_abs_e1", "max_abs_e1_over", "max_abs_e1_post",
+                                        "t_reenter_f1", "t_over_last", "rest_s", "saturated_share")}
+    div = c["diverged"] > 0
+    live = ~div
+    t_re = c["t_reenter_f1"]
+    ok = live & (t_re <= window)
+    over = np.isfinite(c["t_over_last"])  # runs with an over-limit sample (a property of the reference)
+    dwell = over & (c["rest_s"] >= window)
+    tail = over & (horizon - c["t_over_last"] >= window)
+    out = {"runs": int(div.size), "diverged": int(np.sum(div)),
+           "lost_1rad": int(np.sum(div | (c["max_abs_e1"] >= 1.0)))}
+    for key in ("max_abs_e1_over", "max_abs_e1_post"):
+        v = c[key][live]
+        out[f"{key}_p50"], out[f"{key}_p95"] = _pct(v, 50), _pct(v, 95)
+        v = v[np.isfinite(v)]
+        out[f"{key}_max"] = float(np.max(v)) if v.size else None
+    v = t_re[live & np.isfinite(t_re)]
+    out["t_reenter_f1_p50"], out["t_reenter_f1_p95"] = _pct(v, 50), _pct(v, 95)
+    out["t_reenter_f1_max"] = float(np.max(v)) if v.size else None
+    out["dwell_runs"], out["tail_runs"] = int(np.sum(dwell)), int(np.sum(tail))
+    out["reenter_dwell_share"] = float(np.mean(ok[dwell])) if np.any(dwell) else None
+    out["reenter_tail_share"] = float(np.mean(ok[tail])) if np.any(tail) else None
+    v = c["saturated_share"][live]
+    v = v[np.isfinite(v)]
+    out["saturated_share_mean"] = float(np.mean(v)) if v.size else None
+    return {k: out[k] for k in DEMAND_KEYS}
+
+
+def demand_summary(rows: Sequence[dict], controllers: Sequence[str], horizon: float,
+                   window: float = REENTER_WINDOW) -> dict:
+    """{demand (as a string key): {controller: ``demand_columns``}} over the rows of ``anfc compare --demand``."""
+    out = {}
+    for d in sorted({float(r["demand"]) for r in rows}):
+        out[f"{d:g}"] = {}
+        for ctl in controllers:
+            rs = [r for r in rows if r["controller"] == ctl and float(r["demand"]) == d]
+            if rs:
+                out[f"{d:g}"][ctl] = demand_columns({k: [r.get(k) for r in rs] for k in rs[0]}, horizon, window)
+    return out

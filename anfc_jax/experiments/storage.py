@@ -32,22 +32,26 @@ METRIC_COLUMNS = ("max_abs_e1", "max_abs_e1_after", "max_abs_e1_over_phiinf1", "
                   "t_diverged")
 _FLOAT_COLUMNS = ("max_abs_e1", "max_abs_e1_after", "rms_e1", "rms_e1_after", "iae_e1", "violation_fraction",
                   "max_violation_depth", "peak_abs_u", "tv_u", "rms_du", "saturated_share", "t_diverged")
+# the over-limit metrics of a run with ``SimConfig.demand`` (``metrics.demand_finish``)
+DEMAND_COLUMNS = ("demand_share", "t_over_first", "t_over_last", "max_abs_e1_over", "max_abs_e1_post", "t_reenter_f1")
 
 
 # ------------------------------------------------------------------------------ rows
 
-def metric_rows(m: dict, phiinf1: float) -> list[dict]:
-    """Per-run metric columns (``METRIC_COLUMNS``) from a batched metrics dict (NaN = undefined)."""
+def metric_rows(m: dict, phiinf1: float, columns: Sequence[str] = METRIC_COLUMNS) -> list[dict]:
+    """Per-run metric columns (``METRIC_COLUMNS``, and ``DEMAND_COLUMNS`` where ``columns`` has them)
+    from a batched metrics dict (NaN = undefined)."""
     rows = []
+    extra = [k for k in columns if k in DEMAND_COLUMNS]
     for j in range(len(m["max_abs_e1"])):
-        r = {k: float(m[k][j]) for k in _FLOAT_COLUMNS}
+        r = {k: float(m[k][j]) for k in (*_FLOAT_COLUMNS, *extra)}
         vf = m["violation_fraction_per_surface"][j]
         div = bool(m["diverged"][j])
         r["max_abs_e1_over_phiinf1"] = r["max_abs_e1"] / phiinf1
         # any sample with |e1| >= F1; a diverged run has left the funnel by definition
         r["violated"] = int(r["violation_fraction"] > 0 or div)
         r.update(vf_s1=float(vf[0]), vf_s2=float(vf[1]), vf_s3=float(vf[2]), vf_s4=float(vf[3]), diverged=int(div))
-        rows.append({k: r[k] for k in METRIC_COLUMNS})
+        rows.append({k: r[k] for k in columns})
     return rows
 
 
