@@ -65,8 +65,10 @@ def _default() -> Preset:
     # (max|e1| ≈ 0.095 rad at t ≈ 0.1 s, torque saturated). Constant inner funnels remove that
     # (≈ 0.024 rad, no saturation) and leave the steady state unchanged (docs/derivation.md §8).
     phi0 = (0.12, 0.0, 0.0, 0.0)
+    # at the limits (docs/derivation.md §4d–4f, issue 19): the exact reference feed-forward, adaptation only
+    # inside (1 − ε)·F_i, and beyond F1 the braking curve at half the torque the reference leaves
     anfc = DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM, phi0=phi0,
-                   phiinf=_PHI_INF)
+                   phiinf=_PHI_INF, ref_ff="exact", adapt_gate=1.0, brake=0.5)
     model = ModelParams()
     return Preset(
         name="default",

@@ -1,0 +1,277 @@
+"""At the limits (issue 19): the C³ ramp-in, the exact reference feed-forward, the adaptation gate and the
+braking curve of the DSC laws (docs/derivation.md §4d–4f), and the torque-demand axis of ``anfc compare``."""
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from anfc_jax.config import presets
+from anfc_jax.sim import references
+from anfc_jax.sim.rollout import narrow, rollout
+
+
+@pytest.fixture(scope="module")
+def default():
+    return presets.get("default")
+
+
+def _with(p, **kw):
+    """``p`` with the same DSC-table values in ANFC and ANC (brake is ANFC's: a funnel field)."""
+    anc = {k: v for k, v in kw.items() if k != "brake"}
+    return p.replace(anfc=dataclasses.replace(p.anfc, **kw), anc=dataclasses.replace(p.anc, **anc))
+
+
+def _printed(p):
+    """The DSC laws as before issue 19: feed-forward through the CTDs, no gate, no braking curve."""
+    return _with(p, ref_ff="ctd", adapt_gate=0.0, brake=0.0)
+
+
+# ------------------------------------------------------------------------------- the C³ ramp-in
+
+def test_ramp_is_the_7th_order_smoothstep_and_its_derivatives_are_exact():
+    T = 0.8
+    mix = references.make_ref([2.0, 0.5], [3.0, 0.7], [0.3, 1.0], chirp=(0.4, 0.1, 1.0, 5.0),
+                              moves=[(0.2, 1.5, 1.0), (1.0, 0.4, -0.5)], offset=0.1, ramp=T)
+    f = lambda s: references.value(mix, s)  # noqa: E731
+    d1 = lambda s: jax.jvp(f, (s,), (jnp.ones_like(s),))[1]  # noqa: E731
+    d2 = lambda s: jax.jvp(d1, (s,), (jnp.ones_like(s),))[1]  # noqa: E731
+    for t in (0.0, 0.13, 0.4, 0.79, 0.8, 0.95, 1.3, 4.0):
+        x, v, a = (float(y) for y in references.value_and_derivatives(mix, jnp.array(t)))
+        assert v == pytest.approx(float(d1(jnp.array(t))), rel=1e-12, abs=1e-12)
+        assert a == pytest.approx(float(d2(jnp.array(t))), rel=1e-11, abs=1e-11)
+        # the first two values do not depend on the order asked
+        x1, v1 = references.value_and_derivative(mix, jnp.array(t))
+        assert (float(x1), float(v1)) == (x, v)
+    # the blend itself, against numpy's polynomial of 35s⁴ − 84s⁵ + 70s⁶ − 20s⁷ (a constant "sine" of
+    # amplitude 1: x_d = w(t)·sin(π/2))
+    poly = np.polynomial.Polynomial([0, 0, 0, 0, 35, -84, 70, -20])
+    one = references.make_ref([1.0], [1e9], [np.pi / 2], ramp=T)
+    for t in (0.1, 0.37, 0.6):
+        x, v, a = (float(y) for y in references.value_and_derivatives(one, jnp.array(t)))
+        s = t / T
+        assert x == pytest.approx(poly(s), rel=1e-12)
+        assert v == pytest.approx(poly.deriv()(s) / T, rel=1e-9)
+        assert a == pytest.approx(poly.deriv(2)(s) / T ** 2, rel=1e-9)
+    # C³: the first three derivatives of the blend vanish at both ends, so ẍ_d has no jump at T_r
+    for k in (1, 2, 3):
+        assert poly.deriv(k)(0.0) == 0.0 and abs(poly.deriv(k)(1.0)) < 1e-9
+    jump = [float(references.value_and_derivatives(mix, jnp.array(T + d))[2]) for d in (-1e-7, 1e-7)]
+    assert abs(jump[1] - jump[0]) < 1e-4
+
+
+@pytest.mark.parametrize("controller", ["anfc", "anc", "pid"])
+@pytest.mark.parametrize("case", ["case1", "case2"])
+def test_no_torque_spike_where_the_ramp_ends(default, controller, case):
+    """The cosine blend's ẍ_d jumped at T_r and every controller kicked the torque there (7–10 N·m in one
+    sample on case 1); with the C³ blend the largest one-sample |Δu| near T_r is no larger than elsewhere.
+    4 s: case 1 peaks at T_r = 1 s, where the friction reverses with the speed; it does so again at 3 s."""
+    cfg = default.sim.replace(horizon=4.0)
+    ref = references.paper_case(case, default.ramp)
+    r = rollout(controller, default.params(controller), default.plant, ref, default.spec, cfg)
+    t, u = np.asarray(r.record.t), np.asarray(r.record.u)
+    du = np.abs(np.diff(u))
+    tt = t[1:]
+    near = np.abs(tt - default.ramp) <= 0.02
+    assert np.max(du[near]) <= np.max(du[~near])
+
+
+# ------------------------------------------------------------------------------- exact feed-forward
+
+def test_exact_feedforward_equals_ctd_bitwise_with_a_constant_reference(default):
+    """ẋ_d = ẍ_d = 0: the first CTD stays at (x_d, 0) and the feedback part v1 is all the second CTD
+    sees in either mode, so every recorded number is the same (the plant starts off the reference)."""
+    cfg = default.sim.replace(horizon=1.0)
+    ref = references.make_ref(offset=0.04, ramp=0.0)
+    x0 = jnp.array([0.0, 0.0, 0.01, 0.0])
+    for ctl in ("anfc", "anc"):
+        runs = [rollout(ctl, _with(default, ref_ff=ff).params(ctl), default.plant, ref, default.spec, cfg, x0=x0)
+                for ff in ("ctd", "exact")]
+        assert narrow(cfg, default.plant, ref, _with(default, ref_ff="exact").params(ctl)).ref_ff == "exact"
+        assert float(runs[0].metrics["max_abs_e1"]) > 0.01  # the loop really moved
+        for a, b in zip(jax.tree_util.tree_leaves(runs[0].record), jax.tree_util.tree_leaves(runs[1].record)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_exact_feedforward_tracks_better_and_the_traced_form_is_the_same_law(default):
+    """On 0.1 rad at 4 Hz (feasible) the exact derivatives beat the first CTD's lagging estimate; with ff
+    traced (both terms compiled, blended by ff ∈ {0, 1}) the loop is the static one to rounding."""
+    cfg = default.sim.replace(horizon=2.0, transient=1.5, record=False)
+    ref = references.sine(0.1, 0.25, ramp=1.0)
+    out = {}
+    for ff in ("ctd", "exact"):
+        q = _with(default, ref_ff=ff).params("anfc")
+        static = rollout("anfc", q, default.plant, ref, default.spec, cfg).metrics
+        traced = jax.jit(lambda qq: rollout("anfc", qq, default.plant, ref, default.spec, cfg, jit=False).metrics)(q)
+        assert float(traced["max_abs_e1_after"]) == pytest.approx(float(static["max_abs_e1_after"]), rel=1e-9)
+        out[ff] = float(static["max_abs_e1_after"])
+    assert out["exact"] < 0.6 * out["ctd"]
+
+
+# ------------------------------------------------------------------------------- bounded and recovering
+
+def _p2p(dx, dur):
+    return references.point_to_point([(1.0, dur, dx), (3.0, dur, -dx)])
+
+
+def test_adaptation_gate_keeps_the_realistic_p2p_burst_bounded():
+    """`realistic`, ±3 rad in 0.25 s (≈ 2× u_max), the CTD feed-forward: the speed surface leaves F2 early
+    and, at the recovery's cap, the barrier drive ξ(1+|z|)z is ~1000× its small-signal value, so Ŵ1 winds
+    up until the loop blows up (no |e1| rule here: only state bounds and non-finite values); adapting only
+    inside (1 − ε)·F_i keeps it bounded and the error back inside F1 after the bursts."""
+    p = presets.get("realistic")
+    cfg = p.sim.replace(horizon=6.0, div_error=np.inf)
+    ref = _p2p(3.0, 0.25)
+    base = _with(p, ref_ff="ctd", brake=0.0)
+    runs = {g: rollout("anfc", _with(base, adapt_gate=g).params("anfc"), p.plant, ref, p.spec, cfg,
+                       sensor=p.sensor_params()) for g in (0.0, 1.0)}
+    assert bool(runs[0.0].diverged)
+    r = runs[1.0]
+    assert not bool(r.diverged)
+    assert float(np.max(np.asarray(r.record.wnorm)[:, 0])) < 500.0
+    t, viol = np.asarray(r.record.t), np.asarray(r.record.viol[:, 0])
+    assert np.max(t[viol]) < 4.5  # back inside F1 within 1.25 s of the second burst's end (3.25 s)
+
+
+def test_infeasible_p2p_that_diverged_before_stays_bounded():
+    """The issue's case under the default divergence rule (|e1| ≥ 1 rad included): `realistic`, ±2 rad in
+    0.25 s (1.5× u_max): the printed law diverges; the `realistic` preset's law stays within 1 rad."""
+    p = presets.get("realistic")
+    cfg = p.sim.replace(horizon=5.0)
+    ref = _p2p(2.0, 0.25)
+    before = rollout("anfc", _printed(p).params("anfc"), p.plant, ref, p.spec, cfg, sensor=p.sensor_params())
+    now = rollout("anfc", p.params("anfc"), p.plant, ref, p.spec, cfg, sensor=p.sensor_params())
+    assert bool(before.diverged)
+    assert not bool(now.diverged) and float(now.metrics["max_abs_e1"]) < 1.0
+
+
+def test_braking_curve_shortens_the_recovery_after_a_burst(default):
+    """±6 rad in 0.35 s (≈ 2.7× u_max) leaves the load rad behind; the funnel law then closes the gap at
+    most at (1 − ε)(k1 − Ḟ1) ≈ 1.5 rad/s, the braking curve at the speed the torque limit can brake."""
+    cfg = default.sim.replace(horizon=6.0, div_error=np.inf, demand=True)
+    ref = _p2p(6.0, 0.35)
+    t = {}
+    for brake in (0.0, default.anfc.brake):
+        r = rollout("anfc", _with(default, brake=brake).params("anfc"), default.plant, ref, default.spec, cfg)
+        assert not bool(r.diverged)
+        t[brake] = float(r.metrics["t_reenter_f1"])
+    assert t[default.anfc.brake] < 1.0 < t[0.0]
+
+
+def test_gate_and_braking_leave_a_nominal_run_bitwise_unchanged(default):
+    """Inside (1 − ε)·F_i the gate is exactly 1 and the braking curve is not used: the paper case runs are
+    the same bits with and without them."""
+    cfg = default.sim.replace(horizon=3.0)
+    ref = references.paper_case("case1", default.ramp)
+    for ctl in ("anfc", "anc"):
+        a = rollout(ctl, default.params(ctl), default.plant, ref, default.spec, cfg)
+        b = rollout(ctl, _with(default, adapt_gate=0.0, brake=0.0).params(ctl), default.plant, ref, default.spec, cfg)
+        for x, y in zip(jax.tree_util.tree_leaves(a.record), jax.tree_util.tree_leaves(b.record)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+# ------------------------------------------------------------------------------- the torque-demand axis
+
+def _fine_demand(refs, plants, horizon, dt=2.5e-4):
+    """u_req/u_max on a fine grid from the hand-written derivatives (not the AD of feasibility.py)."""
+    ts = jnp.arange(0.0, horizon + dt / 2, dt)
+    out = []
+    for j in range(np.shape(refs.offset)[0]):
+        r = jax.tree_util.tree_map(lambda a: np.asarray(a)[j], refs)
+        pl = jax.tree_util.tree_map(lambda a: np.asarray(a)[j], plants)
+        _, v, a = jax.vmap(lambda s: references.value_and_derivatives(r, s))(ts)
+        u = np.max(np.abs((pl.J_m + pl.J_l) * np.asarray(a) + (pl.b_m + pl.b_l) * np.asarray(v))) + pl.Fc_m + pl.Fc_l
+        out.append(u / pl.u_max)
+    return np.array(out)
+
+
+def test_demand_scaling_reaches_the_asked_demand(default):
+    from anfc_jax.experiments import compare
+
+    c = compare.CompareConfig(n=10, demand=(0.5, 1.5, 3.0), horizon=8.0)
+    r = compare.resolve(c)
+    idx = np.arange(r.n_cases)
+    refs, plants, meta = compare.case_inputs(r, idx)
+    asked = np.array([m["demand"] for m in meta])
+    np.testing.assert_allclose([m["u_req_over_umax"] for m in meta], asked, rtol=1e-6)  # the grid of u_req
+    np.testing.assert_allclose(_fine_demand(refs, plants, 8.0), asked, rtol=0.01)  # a 8× finer grid
+    # case c is reference c % n at every demand: the same signal, scaled by the ratio of the motion torques
+    a, b = (jax.tree_util.tree_map(lambda x: np.asarray(x)[i], refs) for i in (3, 13))
+    va, vb = (np.concatenate([np.ravel(r.amp), [r.chirp_amp], np.ravel(r.move_dx)]) for r in (a, b))
+    fc = float(plants.Fc_m[3] + plants.Fc_l[3])
+    assert np.any(va != 0) and np.all((va != 0) == (vb != 0))
+    np.testing.assert_allclose(vb[va != 0] / va[va != 0], (1.5 * 30.0 - fc) / (0.5 * 30.0 - fc), rtol=1e-6)
+    assert [m["ref_case"] for m in meta] == list(idx % 10)
+    with pytest.raises(ValueError, match="--demand must exceed the friction share"):
+        compare.case_inputs(compare.resolve(compare.CompareConfig(n=2, demand=(0.01,), horizon=2.0)), np.arange(2))
+
+
+@pytest.mark.parametrize("which", ["p2p", "sine"])
+def test_demand_metrics_match_the_trajectory(default, which):
+    """The over-limit metrics accumulated in the scan equal the same figures taken from the recorded run
+    (a p2p burst pair; a sine at ≈ 1.07× u_max, over the limit only near its demand peaks)."""
+    cfg = default.sim.replace(horizon=5.0, demand=True, div_error=np.inf)
+    ref = _p2p(4.0, 0.3) if which == "p2p" else references.sine(0.5, 1 / 2.7, ramp=1.0)
+    pl = default.plant
+    r = rollout("anfc", default.params("anfc"), pl, ref, default.spec, cfg)
+    m = {k: float(v) for k, v in r.metrics.items() if np.ndim(v) == 0}
+    t = np.asarray(r.record.t)
+    e1 = np.abs(np.asarray(r.record.e[:, 0]))
+    _, v, a = (np.asarray(x) for x in jax.vmap(lambda s: references.value_and_derivatives(ref, s))(jnp.asarray(t)))
+    over = np.abs((pl.J_m + pl.J_l) * a + (pl.b_m + pl.b_l) * v) + pl.Fc_m + pl.Fc_l > pl.u_max
+    assert 0 < np.sum(over) < over.size
+    first, last = t[over][0], t[over][-1]
+    assert m["t_over_first"] == first and m["t_over_last"] == last
+    assert m["demand_share"] == pytest.approx(np.mean(over), rel=1e-12)
+    assert m["max_abs_e1_over"] == np.max(e1[(t >= first) & (t <= last)])
+    if last < t[-1]:
+        assert m["max_abs_e1_post"] == np.max(e1[t > last])
+    else:
+        assert np.isnan(m["max_abs_e1_post"])
+    viol = np.asarray(r.record.viol[:, 0])
+    back = np.inf if viol[-1] else max(t[viol][-1] + cfg.h - last, 0.0) if viol.any() else 0.0
+    assert m["t_reenter_f1"] == pytest.approx(back, abs=1e-12)
+    if which == "p2p":
+        assert 0.0 < m["t_reenter_f1"] < 2.0 and not over[-1]
+    else:  # the peak error lags the demand peaks: it lies between over-limit samples
+        k = np.argmax(np.where((t >= first) & (t <= last), e1, -1.0))
+        assert not over[k]
+
+
+def test_compare_demand_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
+    from anfc_jax.cli.main import main
+
+    for args, what in ((["--demand", "-1"], "--demand must be numbers > 0"),
+                       (["--demand", "1.5,x"], "not a number"),
+                       (["--demand", "1.5,1.5"], "each demand at most once"),
+                       (["--demand", "2", "--div-error", "0"], "--div-error must be a number > 0")):
+        out = tmp_path / "c"
+        assert main(["compare", "--n", "2", "--horizon", "1", "--out", str(out), *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and what in err[0], err
+        assert not out.exists()
+
+
+@pytest.mark.slow
+def test_compare_demand_end_to_end(tmp_path):
+    """A small `anfc compare --demand`: rows per demand, demand.json, the table and the figure."""
+    from anfc_jax.cli.main import main
+    from anfc_jax.experiments import storage
+
+    out = tmp_path / "c"
+    assert main(["compare", "--n", "4", "--demand", "1.5,3", "--families", "p2p,sine", "--plants", "nominal",
+                 "--horizon", "3", "--out", str(out), "--no-progress", "--worst", "1"]) == 0
+    rows = storage.read_csv(str(out / "runs.csv"))
+    assert len(rows) == 3 * 4 * 2
+    assert {r["demand"] for r in rows} == {1.5, 3.0}
+    assert all(r[k] is not None for r in rows for k in ("t_over_last", "max_abs_e1_over"))
+    d = json.loads((out / "demand.json").read_text())
+    assert set(d) == {"1.5", "3"} and set(d["3"]) == {"anfc", "anc", "pid"}
+    assert d["1.5"]["anfc"]["runs"] == 4
+    assert "Torque demand" in (out / "summary.md").read_text()
+    assert os.path.getsize(out / "demand_e1.png") > 1000
+    cfg = json.loads((out / "config.json").read_text())["config"]
+    assert cfg["demand"] == [1.5, 3.0] and cfg["sims"]["anfc"]["div_error"] == float("inf")  # the default there
