@@ -57,7 +57,7 @@ from anfc_jax.sim.params import PIDParams
     ({"plant": {"Jl": 0.2}}, "unknown key plant.Jl in preset; allowed keys of [plant]: "
                              + str(sorted(schema.SECTIONS["plant"]))),
     ({"anc": {"phiinf": 1.0}}, "unknown key anc.phiinf in preset; allowed keys of [anc]: "
-                               "['aw', 'gamma', 'k', 'lam', 'm', 'sigma']"),
+                               "['adapt_gate', 'aw', 'gamma', 'k', 'lam', 'm', 'ref_ff', 'sigma']"),
     ({"plant": 3.0}, "[plant] must be a table, got 3.0"),
     ({"base": "nosuch"}, "base: unknown preset 'nosuch'"),
 ])
