@@ -75,10 +75,13 @@ def compare(commit: str = DEFAULT_COMMIT, horizon: float = 2.0, controllers=("an
 
     ``generic_m``: the one-sample step keeps the CTD exponent traced (as the original does) instead of
     the static m = 0.5 of ``rollout()``, whose square-root chain differs from the general power by a few
-    ulp; the step is then the original's bit for bit."""
+    ulp; the step is then the original's bit for bit. Float64: the caller enables x64 (``main`` does; the
+    tests' conftest does)."""
     import jax
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
+    if not jax.config.jax_enable_x64:
+        raise ValueError("equivalence.compare runs in float64: call jax.config.update('jax_enable_x64', True) "
+                         "first (main() does)")
     sys.path.insert(0, extract_commit(commit))
     try:
         o_ro = importlib.import_module("anfc_orig.sim.rollout")
@@ -166,6 +169,8 @@ def main(argv=None):
     ap.add_argument("--horizon", type=float, default=2.0)
     ap.add_argument("--out", help="also write the figures to this JSON file")
     a = ap.parse_args(argv)
+    import jax
+    jax.config.update("jax_enable_x64", True)  # an entry point: the one place that sets the precision
     if not commit_available(a.commit):
         print(f"skipped: commit {a.commit} is not in the local git history (an sdist or a shallow clone); "
               f"`git fetch --unshallow` brings it", file=sys.stderr)

@@ -1,9 +1,10 @@
 """Held-out stage of ``anfc study``: every tuned controller on one set of N new cases, run by
 the batch engine (chunked, sharded, resumable), then held-out statistics and paired tables.
 
-Case i of the held-out set is reference ``families.generate`` case i and plant draw
-``plant_draws.generate`` case i of the held-out seed (the training seed + HELDOUT_OFFSET), so
-no training case reappears. The chunks live in ``DIR/heldout/`` (``config.json``, ``parts/``,
+Case i of the held-out set is reference ``families.generate`` case i (scaled to the servo,
+``families.limits_of``) and plant draw ``plant_draws.generate`` case i of the held-out seed (the
+training seed + HELDOUT_OFFSET), so no training or validation case reappears; its sensor noise is
+run index i (the training and validation streams use disjoint indices, ``data.py``). The chunks live in ``DIR/heldout/`` (``config.json``, ``parts/``,
 ``runs.csv``), exactly as ``anfc compare`` stores them; ``--resume`` recomputes only the chunks
 that are missing.
 """
@@ -40,7 +41,7 @@ def loop_config(preset, sim):
     """The SimConfig of every closed loop the study runs, training and held-out alike.
 
     The sensor's structure is already in ``sim.sensor`` (derived from the preset's [sensor]
-    table); its numbers travel as a pytree (``make_study`` here, ``study_tune.objective``).
+    table); its numbers travel as a pytree (``make_job`` here, ``study_tune`` via the engine).
     """
     return sim.replace(sensor=preset.sim.sensor)
 
@@ -55,14 +56,14 @@ def sim_configs(base, tuned: dict, ho: HeldOut) -> dict:
 
 def cases(base, ho: HeldOut, idx):
     """(stacked refs, stacked plants, meta rows) of held-out case indices idx."""
-    refs, fams = families.generate(idx, ho.families, ho.seed, ho.horizon, ho.ramp)
+    refs, fams = families.generate(idx, ho.families, ho.seed, ho.horizon, ho.ramp, limits=families.limits_of(base))
     plants, kinds = plant_draws.generate(idx, ho.plants, base.plant, ho.variation_pct, ho.seed, ho.horizon,
                                          n_families=len(ho.families))
     meta = [{"case": int(i), "family": f, "plant_kind": k} for i, f, k in zip(idx, fams, kinds)]
     return refs, plant_draws.stack(plants), meta
 
 
-def make_study(base, tuned: dict, ho: HeldOut) -> batch.Study:
+def make_job(base, tuned: dict, ho: HeldOut) -> batch.Job:
     """The batch-engine study of the tuned presets (violations against the study's F1)."""
     sims = sim_configs(base, tuned, ho)
     cached = batch.chunk_cache(lambda idx: cases(base, ho, idx))
@@ -74,7 +75,7 @@ def make_study(base, tuned: dict, ho: HeldOut) -> batch.Study:
     own = [c for c in tuned if controllers.get(c).own_funnel]
     spec = tuned[own[0]].spec if own else base.spec  # F1 of the base (untouched); ANFC's tuned F2..F4
     sensor = None if base.sim.sensor.ideal else base.sensor_params()  # the same sensor for every controller
-    return batch.Study(n_cases=ho.n, controllers=tuple(tuned), cfgs=sims, spec=spec, inputs=inputs,
+    return batch.Job(n_cases=ho.n, controllers=tuple(tuned), cfgs=sims, spec=spec, inputs=inputs,
                        meta=lambda idx: cached(idx)[2], meta_columns=META_COLUMNS, sensor=sensor)
 
 
@@ -90,7 +91,7 @@ def run(base, tuned: dict, ho: HeldOut, out: str, dtype: str, chunk, resume: boo
     """Run (or continue) the held-out chunks; return the rows of DIR/heldout/runs.csv."""
     d = os.path.join(out, "heldout")
     ch = batch.prepare(d, "study-heldout", config_dict(base, tuned, ho, dtype), chunk, ho.n, resume)
-    return batch.run_study(make_study(base, tuned, ho), d, ch, progress=progress, log=log)
+    return batch.run_job(make_job(base, tuned, ho), d, ch, progress=progress, log=log)
 
 
 # ------------------------------------------------------------------------------ statistics
