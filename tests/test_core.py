@@ -367,11 +367,16 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default, loop_cfg):
     assert narrow(cfg, default.plant, references.stack([ref, chirp])).chirp
     assert narrow(cfg, default.plant, ref).plant_structure == plant.structure_of(default.plant)
     narrowed_ff = narrow(cfg, default.plant, ref, default.params("anfc")).ref_ff  # the law's, compared elsewhere
+    # the reference without its zero slots, as rollout() passes it: trimming is "the same up to the rounding
+    # of a differently compiled sum" (trim_reference), not bitwise, once the exact feed-forward puts ẍ_d's
+    # slot terms into the law; this test is about the plant and chirp structure
+    from anfc_jax.sim.rollout import trim_reference
+    trimmed = trim_reference(ref)
     for pl in (default.plant, default.plant._replace(deadzone=1.0, dl_amp=0.5, dl_freq=2.0, Fs_m=0.3, c_s=0.2)):
         narrowed = rollout("anfc", default.params("anfc"), pl, ref, default.spec, cfg)
         # generic plant and reference structure; the CTD exponent static in both (compared below)
         generic = make_rollout("anfc", cfg.replace(ctd_m=0.5, model_damping=False, ref_ff=narrowed_ff))(
-            default.params("anfc"), pl, ref, default.spec, jnp.zeros(4), None)
+            default.params("anfc"), pl, trimmed, default.spec, jnp.zeros(4), None)
         for a, b in zip(jax.tree_util.tree_leaves(narrowed.record), jax.tree_util.tree_leaves(generic.record)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

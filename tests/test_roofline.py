@@ -130,12 +130,13 @@ def test_closed_loop_transcendentals_match_the_model():
     """Per sample and step, default preset (no Stribeck, smooth backlash): the plant RK4 (2 substeps ×
     4 stages) evaluates 3 tanh (backlash, 2 Coulomb frictions) per stage = 24; ANFC adds the 6 tanh
     of its reservoir and, m = 0.5 being static, the 4 CTDs (1 RK4 substep × 4 stages) two square
-    roots and one reciprocal one each per stage (no log, no exp), plus the 2 square roots of ‖Ŵ1‖, ‖Ŵ2‖."""
+    roots and one reciprocal one each per stage (no log, no exp), plus the 2 square roots of ‖Ŵ1‖, ‖Ŵ2‖
+    and the braking curve's one (`default` has brake = 0.5 since issue 19, derivation §4f)."""
     from anfc_jax.config import presets
     p = presets.get("default")
     anfc = R.step_counts_jaxpr(p, "anfc", "float64").per_sample
     pid = R.step_counts_jaxpr(p, "pid", "float64").per_sample
-    assert (anfc["tanh"], anfc["rsqrt"], anfc["sqrt"]) == (24 + 6, 4 * 4, 2 * 4 * 4 + 2)
+    assert (anfc["tanh"], anfc["rsqrt"], anfc["sqrt"]) == (24 + 6, 4 * 4, 2 * 4 * 4 + 2 + 1)
     assert "exp" not in anfc and "log" not in anfc
     assert pid["tanh"] == 24 and "exp" not in pid and "log" not in pid
 
