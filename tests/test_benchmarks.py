@@ -17,6 +17,12 @@ from anfc_jax.sim.rollout import batch_rollout  # noqa: E402
 pytestmark = pytest.mark.slow
 
 
+def _printed(params):
+    """The DSC law numpy_ref implements: no saturation compensation (derivation §4b), the CTD reference
+    feed-forward, no adaptation gate and no braking curve (§4d–4f; `default` has them since issue 19)."""
+    return params._replace(aw=0.0, ff=0.0, adapt_gate=0.0, brake=0.0)
+
+
 @pytest.mark.parametrize("controller", ["anfc", "anc"])
 def test_numpy_reference_agrees_with_jax(controller):
     p = presets.get("default")
@@ -24,7 +30,7 @@ def test_numpy_reference_agrees_with_jax(controller):
     refs = references.stack([references.paper_case("case1", p.ramp), references.paper_case("case2", p.ramp),
                              references.make_ref([2.0, 1.0], [1.5, 0.7], [0.3, 1.0], chirp=(0.5, 0.2, 2.0, 3.0),
                                                  moves=[(0.05, 0.2, 0.4)], offset=0.1, ramp=0.25)])
-    params = p.params(controller)._replace(aw=0.0)  # numpy_ref has no saturation compensation (§4b)
+    params = _printed(p.params(controller))
     r = batch_rollout(controller, sim, params, p.plant, refs, p.spec, axes=(None, None, 0, None))
     o = nr.simulate(nr.to_numpy(params), nr.to_numpy(p.plant), nr.to_numpy(refs), nr.to_numpy(p.spec), sim.n_steps,
                     h=sim.h, substeps=sim.substeps, funnel_on=controller == "anfc", gain_form=sim.gain_form,
@@ -71,7 +77,7 @@ def test_narrowed_numpy_loop_does_the_jax_loops_work(plant_change):
     st = narrow(st, plant, refs, p.params("anfc"))
     assert st.ctd_m == 0.5
     kw = {"structure": tuple(st.plant_structure), "chirp": st.chirp, "ctd_m": st.ctd_m}
-    params = p.params("anfc")._replace(aw=0.0)
+    params = _printed(p.params("anfc"))
     r = batch_rollout("anfc", sim, params, plant, refs, p.spec, axes=(None, None, 0, None))
     o = nr.simulate(nr.to_numpy(params), nr.to_numpy(plant), nr.to_numpy(refs), nr.to_numpy(p.spec), sim.n_steps,
                     h=sim.h, substeps=sim.substeps, gain_form=sim.gain_form, transient=sim.transient, record=True, **kw)
@@ -112,7 +118,7 @@ def test_numpy_reference_has_the_shaft_damping():
     sim = p.sim.replace(horizon=0.3)
     refs = references.stack([references.paper_case("case1", p.ramp), references.sine(0.5, 0.5, ramp=p.ramp)])
     plant = p.plant._replace(c_s=0.4)
-    params = p.params("anfc")._replace(aw=0.0)
+    params = _printed(p.params("anfc"))
     params = params._replace(model=params.model._replace(c_s=0.3))
     r = batch_rollout("anfc", sim, params, plant, refs, p.spec, axes=(None, None, 0, None))
     run = lambda pl, q, **kw: nr.simulate(nr.to_numpy(q), nr.to_numpy(pl), nr.to_numpy(refs),  # noqa: E731
