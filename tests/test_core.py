@@ -273,7 +273,9 @@ def test_vmap_equals_loop(default):
 def test_gradients_match_finite_differences(default):
     # 0.25 s: the C³ ramp-in starts as t⁴, so over 0.15 s the loss barely saw λ3 of the CTDs (|∂| ≈ 4e-6)
     cfg = default.sim.replace(horizon=0.25)
-    P = default.params("anfc")
+    # the CTD feed-forward: with default's exact one (issue 19) the first CTD (on x_d) is not in the law and
+    # ∂/∂λ of its row is exactly 0; this test differentiates through every CTD
+    P = default.params("anfc")._replace(ff=0.0)
     ref = references.paper_case("case1", default.ramp)
 
     def loss(th):
