@@ -17,6 +17,12 @@ from anfc_jax.sim.rollout import batch_rollout  # noqa: E402
 pytestmark = pytest.mark.slow
 
 
+def _printed(params):
+    """The DSC law numpy_ref implements: no saturation compensation (derivation §4b), the CTD reference
+    feed-forward, no adaptation gate and no braking curve (§4d–4f; `default` has them since issue 19)."""
+    return params._replace(aw=0.0, ff=0.0, adapt_gate=0.0, brake=0.0)
+
+
 @pytest.mark.parametrize("controller", ["anfc", "anc"])
 def test_numpy_reference_agrees_with_jax(controller):
     p = presets.get("default")
@@ -24,7 +30,7 @@ def test_numpy_reference_agrees_with_jax(controller):
     refs = references.stack([references.paper_case("case1", p.ramp), references.paper_case("case2", p.ramp),
                              references.make_ref([2.0, 1.0], [1.5, 0.7], [0.3, 1.0], chirp=(0.5, 0.2, 2.0, 3.0),
                                                  moves=[(0.05, 0.2, 0.4)], offset=0.1, ramp=0.25)])
-    params = p.params(controller)._replace(aw=0.0)  # numpy_ref has no saturation compensation (§4b)
+    params = _printed(p.params(controller))
     r = batch_rollout(controller, sim, params, p.plant, refs, p.spec, axes=(None, None, 0, None))
     o = nr.simulate(nr.to_numpy(params), nr.to_numpy(p.plant), nr.to_numpy(refs), nr.to_numpy(p.spec), sim.n_steps,
                     h=sim.h, substeps=sim.substeps, funnel_on=controller == "anfc", gain_form=sim.gain_form,
@@ -71,7 +77,7 @@ def test_narrowed_numpy_loop_does_the_jax_loops_work(plant_change):
     st = narrow(st, plant, refs, p.params("anfc"))
     assert st.ctd_m == 0.5
     kw = {"structure": tuple(st.plant_structure), "chirp": st.chirp, "ctd_m": st.ctd_m}
-    params = p.params("anfc")._replace(aw=0.0)
+    params = _printed(p.params("anfc"))
     r = batch_rollout("anfc", sim, params, plant, refs, p.spec, axes=(None, None, 0, None))
     o = nr.simulate(nr.to_numpy(params), nr.to_numpy(plant), nr.to_numpy(refs), nr.to_numpy(p.spec), sim.n_steps,
                     h=sim.h, substeps=sim.substeps, gain_form=sim.gain_form, transient=sim.transient, record=True, **kw)
@@ -85,7 +91,7 @@ def test_narrowed_numpy_loop_does_the_jax_loops_work(plant_change):
 
 def test_current_step_equals_the_step_before_the_performance_work():
     """benchmarks/equivalence.py: one sample of the current (narrowed) step applied to the carry
-    of the original loop (commit before issue 10) gives the original's numbers to ≤ 1e-15.
+    of the original loop (commit before issue 10) gives the original's numbers exactly.
     Whole runs: over this short horizon the jit/no-jit floor is itself ~1e-16, so the runs are
     held to the per-sample bound grown over 30 samples (1e-13); over 2 s the script measures
     them 100× inside the floor (benchmarks/README.md)."""
@@ -94,10 +100,13 @@ def test_current_step_equals_the_step_before_the_performance_work():
 
     if not commit_available(equivalence.DEFAULT_COMMIT):
         pytest.skip(f"commit {equivalence.DEFAULT_COMMIT} not in the local history (shallow clone)")
-    res = equivalence.compare(horizon=0.03, controllers=("anfc",))
+    # with the CTD exponent traced as in the original, one sample is the original's bit for bit (the
+    # static m = 0.5 of rollout() takes its powers from square roots, a few ulp from the general power:
+    # up to 5 ulp of the carry inside the C³ ramp-in, where the CTD values are ~1e-8; the runs below use it)
+    res = equivalence.compare(horizon=0.03, controllers=("anfc",), generic_m=True)
     assert set(res["one_sample"]) == {"anfc case1", "anfc case2", "anfc 8 sines"}
     for name, v in res["one_sample"].items():
-        assert v["carry"] <= 1e-15 and v["outputs"] <= 1e-15, (name, v)
+        assert v["carry"] == 0.0 and v["outputs"] == 0.0, (name, v)
     for r in res["runs"]:
         assert r["current_vs_original"] <= 1e-13 and r["metrics"] <= 1e-13, r
 
@@ -109,7 +118,7 @@ def test_numpy_reference_has_the_shaft_damping():
     sim = p.sim.replace(horizon=0.3)
     refs = references.stack([references.paper_case("case1", p.ramp), references.sine(0.5, 0.5, ramp=p.ramp)])
     plant = p.plant._replace(c_s=0.4)
-    params = p.params("anfc")._replace(aw=0.0)
+    params = _printed(p.params("anfc"))
     params = params._replace(model=params.model._replace(c_s=0.3))
     r = batch_rollout("anfc", sim, params, plant, refs, p.spec, axes=(None, None, 0, None))
     run = lambda pl, q, **kw: nr.simulate(nr.to_numpy(q), nr.to_numpy(pl), nr.to_numpy(refs),  # noqa: E731

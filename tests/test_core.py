@@ -271,8 +271,11 @@ def test_vmap_equals_loop(default):
 
 @pytest.mark.slow
 def test_gradients_match_finite_differences(default):
-    cfg = default.sim.replace(horizon=0.15)
-    P = default.params("anfc")
+    # 0.25 s: the C³ ramp-in starts as t⁴, so over 0.15 s the loss barely saw λ3 of the CTDs (|∂| ≈ 4e-6)
+    cfg = default.sim.replace(horizon=0.25)
+    # the CTD feed-forward: with default's exact one (issue 19) the first CTD (on x_d) is not in the law and
+    # ∂/∂λ of its row is exactly 0; this test differentiates through every CTD
+    P = default.params("anfc")._replace(ff=0.0)
     ref = references.paper_case("case1", default.ramp)
 
     def loss(th):
@@ -365,11 +368,17 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default, loop_cfg):
     assert not narrow(cfg, default.plant, ref).chirp and narrow(cfg, default.plant, chirp).chirp
     assert narrow(cfg, default.plant, references.stack([ref, chirp])).chirp
     assert narrow(cfg, default.plant, ref).plant_structure == plant.structure_of(default.plant)
+    narrowed_ff = narrow(cfg, default.plant, ref, default.params("anfc")).ref_ff  # the law's, compared elsewhere
+    # the reference without its zero slots, as rollout() passes it: trimming is "the same up to the rounding
+    # of a differently compiled sum" (trim_reference), not bitwise, once the exact feed-forward puts ẍ_d's
+    # slot terms into the law; this test is about the plant and chirp structure
+    from anfc_jax.sim.rollout import trim_reference
+    trimmed = trim_reference(ref)
     for pl in (default.plant, default.plant._replace(deadzone=1.0, dl_amp=0.5, dl_freq=2.0, Fs_m=0.3, c_s=0.2)):
         narrowed = rollout("anfc", default.params("anfc"), pl, ref, default.spec, cfg)
         # generic plant and reference structure; the CTD exponent static in both (compared below)
-        generic = make_rollout("anfc", cfg.replace(ctd_m=0.5, model_damping=False))(
-            default.params("anfc"), pl, ref, default.spec, jnp.zeros(4), None)
+        generic = make_rollout("anfc", cfg.replace(ctd_m=0.5, model_damping=False, ref_ff=narrowed_ff))(
+            default.params("anfc"), pl, trimmed, default.spec, jnp.zeros(4), None)
         for a, b in zip(jax.tree_util.tree_leaves(narrowed.record), jax.tree_util.tree_leaves(generic.record)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -430,7 +439,8 @@ def test_dsc_law_cancels_the_shaft_damping_exactly(default):
 
     c_s = 0.7
     pl = _ideal_damped_plant(c_s)
-    P = default.params("anc")  # ANC: v_i = −k_i·e_i, so the designed accelerations are known
+    P = default.params("anc")._replace(ff=0.0)  # ANC: v_i = −k_i·e_i, so the designed accelerations are known
+    sim = default.sim.replace(ref_ff="ctd")  # υ2 is α̇1 (the exact feed-forward would add ẍ_d)
     rng = np.random.default_rng(3)
     for _ in range(5):
         x = rng.normal(size=4) * np.array([1.0, 5.0, 1.0, 5.0])
@@ -440,7 +450,7 @@ def test_dsc_law_cancels_the_shaft_damping_exactly(default):
         for model_c in (c_s, 0.0):
             q = P._replace(model=P.model._replace(c_s=model_c))
             law = _law(q, jnp.asarray(ups), jnp.asarray(Phi), jnp.asarray(W), jnp.zeros(4), jnp.zeros(4), meas,
-                       default.sim, funnel_on=False)
+                       sim, funnel_on=False)
             e, alphas = np.asarray(law.e), np.asarray(law.alphas)
             load = plant.dynamics_components((x[0], x[1], alphas[2], x[3]), 0.0, 0.0, pl)[1]
             motor = plant.dynamics_components(tuple(x), law.u, 0.0, pl)[3]

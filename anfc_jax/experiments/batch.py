@@ -21,7 +21,8 @@ import numpy as np
 from . import storage
 from .engine import (DEFAULT_MAX_CHUNK, LANES, Job, auto_chunk, chunk_cache, evaluate, n_devices,  # noqa: F401
                      record_runs, run_sensors, stack, tile)
-from .storage import METRIC_COLUMNS, fingerprint, merge, metric_rows, prepare, read_csv, rows_to_csv  # noqa: F401
+from .storage import (DEMAND_COLUMNS, METRIC_COLUMNS, fingerprint, merge, metric_rows, prepare, read_csv,  # noqa: F401
+                      rows_to_csv)
 
 
 def _done_runs(job: Job, chunk: int, n_chunks: int, todo: list) -> int:
@@ -34,7 +35,8 @@ def run_job(job: Job, out: str, chunk: int, progress: bool = True,
     """Evaluate every missing chunk, then merge all parts into ``out/runs.csv``; return the rows."""
     from tqdm import tqdm
 
-    columns = ("controller", *job.meta_columns, *METRIC_COLUMNS)
+    metric_columns = job.metric_columns or METRIC_COLUMNS
+    columns = ("controller", *job.meta_columns, *metric_columns)
     n_chunks = -(-job.n_cases // chunk)
     writer = jax.process_index() == 0
     if writer:
@@ -54,7 +56,8 @@ def run_job(job: Job, out: str, chunk: int, progress: bool = True,
             params, plant, ref = job.inputs(ctl, idx)
             m = evaluate(ctl, job.cfgs[ctl], params, plant, ref, job.spec, pad_to=chunk,
                          sensor=job.sensors(idx))
-            rows.extend({"controller": ctl, **md, **mr} for md, mr in zip(meta, metric_rows(m, phiinf1)))
+            rows.extend({"controller": ctl, **md, **mr}
+                        for md, mr in zip(meta, metric_rows(m, phiinf1, metric_columns)))
             bar.update(len(idx))
         if writer:
             storage.write_part(out, c, rows, columns)

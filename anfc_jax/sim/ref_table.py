@@ -41,8 +41,9 @@ class TableRef(NamedTuple):
         return float(self.t0 + self.dt * (np.shape(self.x)[-1] - 1))
 
 
-def value_and_derivative(r: TableRef, t):
-    """(x_d(t), ẋ_d(t)): cubic Hermite between grid points, the end values held outside."""
+def value_and_derivative(r: TableRef, t, order: int = 1):
+    """(x_d(t), ẋ_d(t)), with ``order=2`` also ẍ_d(t): cubic Hermite between grid points (ẍ_d
+    its second derivative, linear within a grid step), the end values held outside."""
     n = r.x.shape[-1]
     u = (t - r.t0) / r.dt
     i = jnp.clip(jnp.floor(u), 0, n - 2).astype(jnp.int32)
@@ -53,7 +54,10 @@ def value_and_derivative(r: TableRef, t):
     x = (2 * s3 - 3 * s2 + 1) * x0 + (s3 - 2 * s2 + s) * v0 + (-2 * s3 + 3 * s2) * x1 + (s3 - s2) * v1
     dx = ((6 * s2 - 6 * s) * x0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * x1 + (3 * s2 - 2 * s) * v1) / r.dt
     inside = (u >= 0) & (u <= n - 1)
-    return x, jnp.where(inside, dx, 0.0)
+    if order == 1:
+        return x, jnp.where(inside, dx, 0.0)
+    ddx = ((12 * s - 6) * x0 + (6 * s - 4) * v0 + (-12 * s + 6) * x1 + (6 * s - 2) * v1) / (r.dt * r.dt)
+    return x, jnp.where(inside, dx, 0.0), jnp.where(inside, ddx, 0.0)
 
 
 PAD = 100  # samples of cubic extrapolation at each end before the smoothing spline
@@ -76,6 +80,17 @@ def _spline_derivative(t: np.ndarray, x: np.ndarray, tg: np.ndarray) -> tuple:
     X = np.concatenate([P.polyval(tl, cl), x, P.polyval(tr, cr)])
     sp = make_smoothing_spline(T, X)
     return sp(tg), sp.derivative()(tg)
+
+
+def _interpolate(where: str):
+    """``scipy.interpolate`` (not a run-time dependency of the package), or ValueError saying
+    what to install or to give instead."""
+    try:
+        from scipy import interpolate
+    except ImportError:
+        raise ValueError(f"{where}: a reference file without an xd_dot column, or off a uniform time grid, "
+                         "needs scipy for its spline (pip install scipy); or give xd_dot on a uniform grid") from None
+    return interpolate
 
 
 def from_columns(cols: dict, where: str) -> TableRef:
@@ -107,9 +122,10 @@ def from_columns(cols: dict, where: str) -> TableRef:
     if "xd_dot" in cols:
         v = np.asarray(cols["xd_dot"], float)
         if not uniform:
-            from scipy.interpolate import CubicSpline
+            CubicSpline = _interpolate(where).CubicSpline
             x, v = CubicSpline(t, x)(tg), CubicSpline(t, v)(tg)
     else:
+        _interpolate(where)
         xs, v = _spline_derivative(t, x, tg)
         x = x if uniform else xs
     return TableRef(float(t[0]), dt, np.asarray(x, float), np.asarray(v, float))
