@@ -14,10 +14,12 @@ writes files (``is_writer``), and results come back with ``multihost_utils``.
 one per core), each running its share of the batch on its own core: XLA:CPU spreads one
 device's small per-sample kernels over the cores poorly (the ANFC loop at B = 4096 ran
 7.3e6–8.5e6 steps/s on one device with 2 threads, 8.7e6 pinned to one core, 1.3e7–1.8e7 on
-2 devices on the 2-core benchmark machine). The default stays 1: another device count
-changes the per-device batch, and with it the last bits of some runs (equal to rounding, not
-bitwise: up to 3.5e-5 relative in one metric of a 1536-row compare), so results would
-otherwise depend on the machine's core count.
+2 devices on the 2-core benchmark machine). ``anfc compare`` and ``anfc sweep`` default to
+auto: the batch engine runs fixed-width shards with one program per device, so their results
+are bitwise the same on any device count (``engine.evaluate``). ``anfc-tune`` and ``anfc
+study`` default to 1: the tuning loss is a mean over the batch that XLA reduces across
+devices, equal to rounding (1e-12), not bitwise, on another device count. With several
+processes the default is one device per process.
 """
 from __future__ import annotations
 
@@ -38,11 +40,15 @@ def _cpu_devices(text: str):
     return n
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+def add_arguments(p: argparse.ArgumentParser, cpu_default=1) -> None:
+    """The device and process options; ``cpu_default`` is the command's ``--cpu-devices``
+    default (1 or "auto"; several processes take 1 per process unless it is given)."""
     g = p.add_argument_group("devices and processes")
-    g.add_argument("--cpu-devices", type=_cpu_devices, default=1, metavar="N|auto",
-                   help="JAX devices a CPU host is split into (auto: one per core; default 1); "
-                        "ignored when XLA_FLAGS sets --xla_force_host_platform_device_count")
+    g.add_argument("--cpu-devices", type=_cpu_devices, default=None, metavar="N|auto",
+                   help=f"JAX devices a CPU host is split into (auto: one per core; default {cpu_default}, "
+                        "1 per process with several processes); ignored when XLA_FLAGS sets "
+                        "--xla_force_host_platform_device_count")
+    p.set_defaults(cpu_devices_default=cpu_default)
     g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                    help="address of process 0's coordinator (with --num-processes and --process-id)")
     g.add_argument("--num-processes", type=int, default=None, metavar="N", help="number of processes")
@@ -87,6 +93,15 @@ def cpu_device_count(value) -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def cpu_devices(args, several: bool = False):
+    """The ``--cpu-devices`` value in force: as given, else the command's default (1 for a
+    process of a multi-process run)."""
+    value = getattr(args, "cpu_devices", None)
+    if value is not None:
+        return value
+    return 1 if several else getattr(args, "cpu_devices_default", 1)
+
+
 def set_cpu_devices(value) -> None:
     """Split the CPU backend into ``value`` devices (before JAX starts its backends); a device
     count already in XLA_FLAGS wins, and a started backend is left as it is."""
@@ -104,8 +119,8 @@ def set_cpu_devices(value) -> None:
 def initialize(args) -> bool:
     """Split the CPU host (``--cpu-devices``), then join the process group described by ``args``
     (no-op for one process). True if joined."""
-    set_cpu_devices(getattr(args, "cpu_devices", None))
     kw = settings(args)
+    set_cpu_devices(cpu_devices(args, several=kw is not None))
     if kw is None or _STARTED["done"]:
         return False
     import jax

@@ -17,6 +17,8 @@ import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+jax.devices()  # start the backend with one CPU device: a CLI called in-process (compare and sweep
+# default to --cpu-devices auto) then keeps it instead of splitting the test process's host
 
 LOOP_HORIZON = 3.0  # s: the closed-loop tests' horizon (the default transient, 2 s, lies inside it)
 
@@ -53,5 +55,5 @@ def subprocess_env(jax_cache_dir):
     e["JAX_COMPILATION_CACHE_DIR"] = jax_cache_dir
     e["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     e["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
-    e.pop("XLA_FLAGS", None)
+    e["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"  # compare/sweep default to auto
     return e

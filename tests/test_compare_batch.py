@@ -85,11 +85,14 @@ idx = np.arange(5)  # odd: padded to a multiple of the device count
 refs, _ = families.generate(idx, families.FAMILIES, 1, 0.3, 1.0)
 plants, _ = plant_draws.generate(idx, plant_draws.PLANT_KINDS, p.plant, 20.0, 1, 0.3, 5)
 out = {}
+ran = []  # (device id, shards) of every per-device dispatch
+run_shards = engine._run_shards
+engine._run_shards = lambda fn, d, shards, shared: ran.append((d.id, len(shards))) or run_shards(fn, d, shards, shared)
 for ctl in ("anfc",):
-    m = batch.evaluate(ctl, cfg, batch.tile(p.params(ctl), 5), plant_draws.stack(plants), refs, p.spec)
+    # shard width 8 over 5 runs padded to 16: two shards, one per device on two devices
+    m = batch.evaluate(ctl, cfg, batch.tile(p.params(ctl), 5), plant_draws.stack(plants), refs, p.spec, pad_to=16, shard=8)
     out[ctl] = {k: np.asarray(v, float).tolist() for k, v in m.items()}
-fn, shard, _ = engine.sharded_metrics_fn("anfc", cfg, engine.n_devices())
-out["mesh_devices"] = len(shard.device_set)
+out["ran"] = sorted(ran)
 print(json.dumps(out))
 """
 
@@ -103,12 +106,23 @@ def test_two_virtual_devices_match_one(env):
                            text=True, timeout=300)
         assert r.returncode == 0, r.stderr
         res[n] = json.loads(r.stdout.strip().splitlines()[-1])
-    assert res[1]["mesh_devices"] == 1 and res[2]["mesh_devices"] == 2
+    assert res[1]["ran"] == [[0, 2]] and res[2]["ran"] == [[0, 1], [1, 1]]
     for ctl in ("anfc",):
         for k, v in res[1][ctl].items():
-            # bitwise equal on the development machine (per-device batches padded to 8 lanes);
-            # allow last-bit rounding where XLA vectorises batch positions differently
-            np.testing.assert_allclose(np.asarray(res[2][ctl][k]), np.asarray(v), rtol=1e-12, atol=0,
-                                       err_msg=f"{ctl}.{k}")
+            # bitwise: every device runs the same one-device program of the shard width
+            assert np.array_equal(np.asarray(res[2][ctl][k]), np.asarray(v), equal_nan=True), f"{ctl}.{k}"
         assert len(res[1][ctl]["max_abs_e1"]) == 5
         assert len(set(res[1][ctl]["max_abs_e1"])) == 5  # five different runs, not one repeated
+
+
+def test_shard_width_depends_on_the_chunk_only(monkeypatch):
+    """The shard width (and so a run's program) follows the chunk size, never the device
+    count; the automatic chunk gives every device at least one whole shard (64 GiB free)."""
+    from anfc_jax.experiments import engine
+
+    monkeypatch.setattr(engine.os, "sysconf", lambda name: 2 ** 24 if name == "SC_AVPHYS_PAGES" else 4096)
+    assert [engine.shard_size(c) for c in (1, 8, 9, 64, 65, 512, 4096)] == [8, 8, 16, 64, 64, 64, 64]
+    for n_dev in (1, 2, 3, 16):
+        c = engine.auto_chunk(4096, n_dev)
+        assert engine.shard_size(c) == engine.SHARD and c % engine.SHARD == 0 and c >= engine.SHARD * n_dev, (n_dev, c)
+    assert engine.auto_chunk(20, 4) == 20 and engine.auto_chunk(100, 1) == 64

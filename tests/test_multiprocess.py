@@ -45,17 +45,20 @@ def two_process_rows(env, tmp_path_factory):
 
 @pytest.mark.slow
 def test_two_process_compare_equals_one_process(tmp_path, env, two_process_rows):
-    """Byte-identical runs.csv: two processes of one CPU device each against one process with two
-    (virtual) devices, i.e. the same global device count and the same per-device batches. (A
-    different device count may change the last bit where XLA vectorises lanes differently.)"""
-    one = str(tmp_path / "one")
-    env1 = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", one], env=env1, capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    """Byte-identical runs.csv: two processes of one CPU device each, one process with two
+    (virtual) devices and one process with one device (fixed-width shards, one program per
+    device: the device count does not change a bit)."""
     rows, log = two_process_rows
     assert "2 process(es)" in log
-    assert rows.count("\n") == 1 + 3 * 6 and rows == open(os.path.join(one, "runs.csv")).read()
+    assert rows.count("\n") == 1 + 3 * 6
+    for n in (2, 1):
+        one = str(tmp_path / f"one{n}")
+        env1 = dict(env, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", one], env=env1, capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert f"{n} × cpu device(s), 1 process(es)" in r.stderr, r.stderr[-500:]
+        assert rows == open(os.path.join(one, "runs.csv")).read(), n
 
 
 def test_bad_process_arguments_exit_2(tmp_path, capsys):
@@ -90,6 +93,16 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env)
                            text=True, timeout=120)
         n, auto = map(int, r.stdout.split())
         assert n == (auto if want is None else want), (value, flags, r.stdout, r.stderr[-500:])
+    # the defaults: compare and sweep one device per core, anfc-tune and study one, and one per
+    # process of a multi-process run (checked on the parsed options, before any backend starts)
+    code = ("import sys; from anfc_jax import distributed as d; from anfc_jax.cli.main import build_parser; "
+            "from tuning.cli import build_parser as tune; a = build_parser().parse_args(sys.argv[1:]); "
+            "t = tune().parse_args(['--out', 'x']); "
+            "print(d.cpu_devices(a), d.cpu_devices(a, several=True), d.cpu_devices(t))")
+    for cmd in ("compare", "sweep"):
+        argv = [cmd, "--out", "x"] + (["--config", "c.toml"] if cmd == "sweep" else [])
+        r = subprocess.run([sys.executable, "-c", code, *argv], env=env, capture_output=True, text=True, timeout=120)
+        assert r.stdout.split() == ["auto", "1", "1"], (cmd, r.stdout, r.stderr[-1000:])
     r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", str(tmp_path / "three"),
                         "--cpu-devices", "3"], env=dict(env, XLA_FLAGS=""), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "3 × cpu device(s)" in r.stderr, r.stderr[-1000:]

@@ -22,7 +22,8 @@ from anfc_jax.sim import controllers
 from .config import DEFAULT_LR, TuneConfig
 from .space import DEFAULT_PARAMS
 
-DIST_KEYS = ("coordinator", "num_processes", "process_id", "distributed", "cpu_devices")  # anfc_jax.distributed
+DIST_KEYS = ("coordinator", "num_processes", "process_id", "distributed", "cpu_devices",  # anfc_jax.distributed
+             "cpu_devices_default")
 PROG = "anfc-tune"
 
 

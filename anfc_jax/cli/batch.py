@@ -34,12 +34,12 @@ def _csv_list(allowed, what):
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="results folder (created)")
     p.add_argument("--chunk", type=int, default=None,
-                   help="cases per chunk (default: sized to free memory, at most 512, a multiple of the device count)")
+                   help="cases per chunk (default: sized to free memory, at most 512, whole shards on every device)")
     p.add_argument("--resume", action="store_true", help="continue the run stored in --out (same configuration)")
     p.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="tables only")
-    distributed.add_arguments(p)
+    distributed.add_arguments(p, cpu_default="auto")
 
 
 def register(subparsers) -> None:

@@ -19,8 +19,8 @@ import jax
 import numpy as np
 
 from . import storage
-from .engine import (DEFAULT_MAX_CHUNK, LANES, Job, auto_chunk, chunk_cache, evaluate, n_devices,  # noqa: F401
-                     record_runs, run_sensors, stack, tile)
+from .engine import (DEFAULT_MAX_CHUNK, LANES, SHARD, Job, auto_chunk, chunk_cache, evaluate,  # noqa: F401
+                     n_devices, record_runs, run_sensors, shard_size, stack, tile)
 from .storage import METRIC_COLUMNS, fingerprint, merge, metric_rows, prepare, read_csv, rows_to_csv  # noqa: F401
 
 
@@ -44,6 +44,7 @@ def run_job(job: Job, out: str, chunk: int, progress: bool = True,
     if done_runs:
         log(f"resuming: {n_chunks - len(todo)} of {n_chunks} chunks already done")
     phiinf1 = float(np.asarray(job.spec.phiinf)[0])
+    shard = shard_size(chunk)  # the job's shard width: the same on any device count
     bar = tqdm(total=job.n_cases * len(job.controllers), initial=done_runs, unit="run",
                disable=not progress, file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
     for c in todo:
@@ -53,7 +54,7 @@ def run_job(job: Job, out: str, chunk: int, progress: bool = True,
         for ctl in job.controllers:
             params, plant, ref = job.inputs(ctl, idx)
             m = evaluate(ctl, job.cfgs[ctl], params, plant, ref, job.spec, pad_to=chunk,
-                         sensor=job.sensors(idx))
+                         sensor=job.sensors(idx), shard=shard)
             rows.extend({"controller": ctl, **md, **mr} for md, mr in zip(meta, metric_rows(m, phiinf1)))
             bar.update(len(idx))
         if writer:

@@ -167,10 +167,9 @@ def prepare(out: str, kind: str, config: dict, chunk: Optional[int], n_cases: in
 
 def multi_process_chunk(n_cases: int, n_dev: int) -> int:
     """The chunk size every process of a multi-process run derives alike (no memory reading)."""
-    from .engine import DEFAULT_MAX_CHUNK
+    from .engine import DEFAULT_MAX_CHUNK, SHARD, whole_shards
 
-    c = min(n_cases, DEFAULT_MAX_CHUNK)
-    return max(n_dev, (c // n_dev) * n_dev)
+    return whole_shards(min(n_cases, max(DEFAULT_MAX_CHUNK, SHARD * n_dev)))
 
 
 def _check_resume(out, cfg_path, kind, config, fp, code, chunk, resume) -> int:
