@@ -1,7 +1,7 @@
 """References from files: ``reference = { kind = "file", path = "x_d.csv" }`` in ``[run]``.
 
 The file (CSV with a header line, ``.csv.gz``, or NPZ) has columns ``t`` (s, increasing) and
-``x_d`` (rad), optionally ``xd_dot`` (rad/s). It becomes a ``TableRef``: x_d and ẋ_d on a
+``x_d`` (rad), optionally ``xd_dot`` (rad/s) and ``xd_ddot`` (rad/s², with ``xd_dot``). It becomes a ``TableRef``: x_d and ẋ_d on a
 uniform grid (the file's median step), and between grid points the cubic Hermite interpolant of
 those values and slopes, so that x_d and ẋ_d at any t (the sample grid t_k = k·h of any h) are
 consistent to O(step⁴) and exact at the grid points.
@@ -14,6 +14,10 @@ at ẋ_d(0) as for the analytic references. A non-uniform file is resampled onto
 through the same spline (x_d) or a cubic spline (a given ẋ_d). Before the first and after the
 last row the reference holds the end value with ẋ_d = 0; ``check_covers`` refuses a horizon that
 the file does not cover. No ramp-in is applied: the file is the reference.
+
+ẍ_d (the exact reference feed-forward of the ``default`` law reads it): the derivative of the
+cubic Hermite interpolant of ẋ_d with nodal slopes ``xd_ddot`` from the file, or else central
+differences of ẋ_d on the grid (O(step²)).
 
 The rollout uses it through ``references.split``/``split_value_and_derivative`` (a two-line
 dispatch there); ``chirp_amp`` = 0 tells ``rollout.narrow`` that it has no chirp term.
@@ -31,6 +35,7 @@ class TableRef(NamedTuple):
     dt: float  # s, grid step
     x: np.ndarray  # (N,) rad, x_d on the grid
     xdot: np.ndarray  # (N,) rad/s, ẋ_d on the grid
+    xddot: np.ndarray  # (N,) rad/s², ẍ_d on the grid (the file's xd_ddot, or central differences of ẋ_d)
 
     @property
     def chirp_amp(self):  # read by rollout.narrow: a table has no chirp term
@@ -56,7 +61,9 @@ def value_and_derivative(r: TableRef, t, order: int = 1):
     inside = (u >= 0) & (u <= n - 1)
     if order == 1:
         return x, jnp.where(inside, dx, 0.0)
-    ddx = ((12 * s - 6) * x0 + (6 * s - 4) * v0 + (-12 * s + 6) * x1 + (6 * s - 2) * v1) / (r.dt * r.dt)
+    a0, a1 = jnp.take(r.xddot, i, axis=-1) * r.dt, jnp.take(r.xddot, i + 1, axis=-1) * r.dt
+    w0, w1 = jnp.take(r.xdot, i, axis=-1), jnp.take(r.xdot, i + 1, axis=-1)
+    ddx = ((6 * s2 - 6 * s) * w0 + (3 * s2 - 4 * s + 1) * a0 + (-6 * s2 + 6 * s) * w1 + (3 * s2 - 2 * s) * a1) / r.dt
     return x, jnp.where(inside, dx, 0.0), jnp.where(inside, ddx, 0.0)
 
 
@@ -98,8 +105,10 @@ def from_columns(cols: dict, where: str) -> TableRef:
     for c in ("t", "x_d"):
         if c not in cols:
             raise ValueError(f"{where}: column {c!r} is missing (columns found: {', '.join(cols) or 'none'}; "
-                             "required: t, x_d; optional: xd_dot)")
-    names = ["t", "x_d"] + (["xd_dot"] if "xd_dot" in cols else [])
+                             "required: t, x_d; optional: xd_dot, xd_ddot)")
+    if "xd_ddot" in cols and "xd_dot" not in cols:
+        raise ValueError(f"{where}: column 'xd_ddot' needs column 'xd_dot' too")
+    names = ["t", "x_d"] + [c for c in ("xd_dot", "xd_ddot") if c in cols]
     n = len(cols["t"])
     for c in names:
         if len(cols[c]) != n:
@@ -128,7 +137,12 @@ def from_columns(cols: dict, where: str) -> TableRef:
         _interpolate(where)
         xs, v = _spline_derivative(t, x, tg)
         x = x if uniform else xs
-    return TableRef(float(t[0]), dt, np.asarray(x, float), np.asarray(v, float))
+    if "xd_ddot" in cols:
+        a = np.asarray(cols["xd_ddot"], float)
+        a = a if uniform else _interpolate(where).CubicSpline(t, a)(tg)
+    else:
+        a = np.gradient(np.asarray(v, float), dt)
+    return TableRef(float(t[0]), dt, np.asarray(x, float), np.asarray(v, float), np.asarray(a, float))
 
 
 def load(path: str, where: str = "run.reference.path") -> TableRef:
