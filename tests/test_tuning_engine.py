@@ -109,10 +109,11 @@ def test_never_worse_than_a_start_that_is_already_the_optimum():
 @pytest.mark.slow
 def test_the_selection_takes_a_better_validated_iterate():
     """A real job that improves, on the file's one job shape (the programs the other tests
-    compiled): every Adam iterate but adam:4 validates better than the start, adam:2 best
-    (measured: 0.383 at the start, 0.226, 3.57, 0.338), so the returned point is the best
-    validated iterate, neither the start nor the last."""
-    s, eng = _engine(steps=6, lr=0.1)
+    compiled): every Adam iterate validates better than the start, adam:2 best (measured with
+    the issue-19 default law: 0.295 at the start, 0.109, 0.131, 0.166; at lr 0.05-0.3 the last
+    iterate is the best), so the returned point is the best validated iterate, neither the
+    start nor the last."""
+    s, eng = _engine(steps=6, lr=0.5)
     start = eng.prepare()
     eng.adam(start, None)
     res = eng.result()
