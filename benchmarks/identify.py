@@ -51,14 +51,7 @@ def realistic_sensor(noise: float, seed: int):
 def guess_of(truth, seed: int, spread: float):
     from anfc_jax.ident import model
 
-    rng = np.random.default_rng(seed)
-    f = {n: float(np.exp(rng.uniform(-spread, spread))) for n in model.FIT_DEFAULT}
-    pl, m = truth.plant, truth.model
-    alpha = pl.alpha * f["alpha"]
-    plant = pl._replace(alpha=alpha, r=pl.r * pl.alpha / alpha, Fc_m=pl.Fc_m * f["Fc_m"], Fs_m=pl.Fs_m * f["Fc_m"],
-                        Fc_l=pl.Fc_l * f["Fc_l"], Fs_l=pl.Fs_l * f["Fc_l"])
-    mdl = m._replace(**{n: getattr(m, n) * f[n] for n in model.MODEL_FIELDS if getattr(m, n) > 0})
-    return truth.replace(name=f"{truth.name}-guess", plant=plant, model=mdl)
+    return model.perturbed(truth, seed, spread, name=f"{truth.name}-guess")
 
 
 def one(name: str, duration: float, seed: int, spread: float, noise: float, log) -> dict:

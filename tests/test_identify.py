@@ -21,16 +21,8 @@ def _servo(name="light"):
 
 
 def _guess(truth, seed=0, spread=0.5):
-    """The truth's [model] and fitted [plant] fields each off by a seeded factor in e^±spread,
-    the backlash shape r·α and the friction shape F_s/F_c kept."""
-    rng = np.random.default_rng(seed)
-    f = {n: float(np.exp(rng.uniform(-spread, spread))) for n in model.FIT_DEFAULT}
-    pl, m = truth.plant, truth.model
-    alpha = pl.alpha * f["alpha"]
-    plant = pl._replace(alpha=alpha, r=pl.r * pl.alpha / alpha, Fc_m=pl.Fc_m * f["Fc_m"], Fs_m=pl.Fs_m * f["Fc_m"],
-                        Fc_l=pl.Fc_l * f["Fc_l"], Fs_l=pl.Fs_l * f["Fc_l"])
-    mdl = m._replace(**{n: getattr(m, n) * f[n] for n in model.MODEL_FIELDS})
-    return truth.replace(name="guess", plant=plant, model=mdl)
+    """The truth's [model] and fitted [plant] fields each off by a seeded factor in e^±spread."""
+    return model.perturbed(truth, seed, spread)
 
 
 def _recording(truth, guess, duration, seed=0):

@@ -63,6 +63,7 @@ def test_ramp_is_the_7th_order_smoothstep_and_its_derivatives_are_exact():
     assert abs(jump[1] - jump[0]) < 1e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("controller", ["anfc", "anc", "pid"])
 @pytest.mark.parametrize("case", ["case1", "case2"])
 def test_no_torque_spike_where_the_ramp_ends(default, controller, case):
@@ -81,6 +82,7 @@ def test_no_torque_spike_where_the_ramp_ends(default, controller, case):
 
 # ------------------------------------------------------------------------------- exact feed-forward
 
+@pytest.mark.slow
 def test_exact_feedforward_equals_ctd_bitwise_with_a_constant_reference(default):
     """ẋ_d = ẍ_d = 0: the first CTD stays at (x_d, 0) and the feedback part v1 is all the second CTD
     sees in either mode, so every recorded number is the same (the plant starts off the reference)."""
@@ -96,6 +98,7 @@ def test_exact_feedforward_equals_ctd_bitwise_with_a_constant_reference(default)
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_exact_feedforward_tracks_better_and_the_traced_form_is_the_same_law(default):
     """On 0.1 rad at 4 Hz (feasible) the exact derivatives beat the first CTD's lagging estimate; with ff
     traced (both terms compiled, blended by ff ∈ {0, 1}) the loop is the static one to rounding."""
@@ -117,6 +120,7 @@ def _p2p(dx, dur):
     return references.point_to_point([(1.0, dur, dx), (3.0, dur, -dx)])
 
 
+@pytest.mark.slow
 def test_adaptation_gate_keeps_the_realistic_p2p_burst_bounded():
     """`realistic`, ±3 rad in 0.25 s (≈ 2× u_max), the CTD feed-forward: the speed surface leaves F2 early
     and, at the recovery's cap, the barrier drive ξ(1+|z|)z is ~1000× its small-signal value, so Ŵ1 winds
@@ -136,6 +140,7 @@ def test_adaptation_gate_keeps_the_realistic_p2p_burst_bounded():
     assert np.max(t[viol]) < 4.5  # back inside F1 within 1.25 s of the second burst's end (3.25 s)
 
 
+@pytest.mark.slow
 def test_infeasible_p2p_that_diverged_before_stays_bounded():
     """The issue's case under the default divergence rule (|e1| ≥ 1 rad included): `realistic`, ±2 rad in
     0.25 s (1.5× u_max): the printed law diverges; the `realistic` preset's law stays within 1 rad."""
@@ -148,6 +153,7 @@ def test_infeasible_p2p_that_diverged_before_stays_bounded():
     assert not bool(now.diverged) and float(now.metrics["max_abs_e1"]) < 1.0
 
 
+@pytest.mark.slow
 def test_braking_curve_shortens_the_recovery_after_a_burst(default):
     """±6 rad in 0.35 s (≈ 2.7× u_max) leaves the load rad behind; the funnel law then closes the gap at
     most at (1 − ε)(k1 − Ḟ1) ≈ 1.5 rad/s, the braking curve at the speed the torque limit can brake."""
@@ -161,6 +167,7 @@ def test_braking_curve_shortens_the_recovery_after_a_burst(default):
     assert t[default.anfc.brake] < 1.0 < t[0.0]
 
 
+@pytest.mark.slow
 def test_gate_and_braking_leave_a_nominal_run_bitwise_unchanged(default):
     """Inside (1 − ε)·F_i the gate is exactly 1 and the braking curve is not used: the paper case runs are
     the same bits with and without them."""
@@ -188,6 +195,7 @@ def _fine_demand(refs, plants, horizon, dt=2.5e-4):
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_demand_scaling_reaches_the_asked_demand(default):
     from anfc_jax.experiments import compare
 
@@ -209,6 +217,7 @@ def test_demand_scaling_reaches_the_asked_demand(default):
         compare.case_inputs(compare.resolve(compare.CompareConfig(n=2, demand=(0.01,), horizon=2.0)), np.arange(2))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["p2p", "sine"])
 def test_demand_metrics_match_the_trajectory(default, which):
     """The over-limit metrics accumulated in the scan equal the same figures taken from the recorded run

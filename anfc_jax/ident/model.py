@@ -318,3 +318,16 @@ def loss(setup: Setup, g, D, seg: Segments, sc: Scales, sp=None):
     r, _ = residuals(setup, g, D, seg, sc, sp)
     v = jnp.mean(huber(r))
     return jnp.where(jnp.isfinite(v), v, 1e30)
+
+
+def perturbed(truth, seed: int, spread: float, name: str = "guess"):
+    """A first guess for tests and benchmarks: the truth's [model] and fitted [plant] fields each
+    off by a seeded factor in e^±spread, the backlash shape r·α and the friction shape F_s/F_c kept."""
+    rng = np.random.default_rng(seed)
+    f = {n: float(np.exp(rng.uniform(-spread, spread))) for n in FIT_DEFAULT}
+    pl, m = truth.plant, truth.model
+    alpha = pl.alpha * f["alpha"]
+    plant = pl._replace(alpha=alpha, r=pl.r * pl.alpha / alpha, Fc_m=pl.Fc_m * f["Fc_m"], Fs_m=pl.Fs_m * f["Fc_m"],
+                        Fc_l=pl.Fc_l * f["Fc_l"], Fs_l=pl.Fs_l * f["Fc_l"])
+    mdl = m._replace(**{n: getattr(m, n) * f[n] for n in MODEL_FIELDS})
+    return truth.replace(name=name, plant=plant, model=mdl)
