@@ -1,4 +1,4 @@
-"""Batch evaluation engine: many closed-loop runs as one jitted, sharded ``vmap``.
+"""Batch evaluation engine: many closed-loop runs as fixed-width vmapped shards on every device.
 
 Each call evaluates a stacked batch of (params, plant, ref) with the metrics-only rollout of
 one controller as **shards of a fixed width S** (``shard_size``: at most SHARD, a multiple of
