@@ -70,6 +70,27 @@ def test_feasible_speed_and_acceleration(batch):
     assert on_limit.sum() >= 3
 
 
+def test_peak_table_blocks_and_chunks_equal_one_program_and_do_not_depend_on_the_batch():
+    """The peak search runs in blocks of PEAK_BLOCK references and chunks of PEAK_CHUNK grid points:
+    a batch of 19 (one block and a padded one) on a horizon of 3 chunks (the last one padded) gives
+    the maxima of one program over the whole batch and grid (a dropped chunk or row would miss
+    them), and a case's row does not depend on the cases beside it."""
+    h = 1.2 * families.PEAK_CHUNK * families.GRID_DT * 2  # 4916 grid points: 3 chunks
+    raw = [families._draw(families.family_of(i, families.FAMILIES), np.random.default_rng([9, 0, i]), h, 0.5)
+           for i in range(19)]
+    refs = references.stack(raw)
+    J, b = np.linspace(0.1, 0.3, 19), np.linspace(0.0, 0.05, 19)
+    t = families.peak_table(refs, h, J, b)
+    ts = jnp.linspace(0.0, h, int(np.ceil(h / families.GRID_DT)) + 1)
+    v, a = jax.vmap(lambda r: families._derivatives(r, ts))(refs)
+    want = np.stack([np.max(np.abs(v), 1), np.max(np.abs(a), 1), np.max(np.abs(J[:, None] * a + b[:, None] * v), 1)], 1)
+    np.testing.assert_allclose(t, want, rtol=1e-14)
+    assert np.argmax(np.abs(np.asarray(a[0]))) > 2 * families.PEAK_CHUNK or \
+        np.any(np.argmax(np.abs(np.asarray(a)), 1) > 2 * families.PEAK_CHUNK)  # the last chunk holds maxima
+    alone = families.peak_table(jax.tree_util.tree_map(lambda x: x[17:18], refs), h, J[17], b[17])
+    np.testing.assert_array_equal(alone[0], t[17])
+
+
 def test_family_specific_structure():
     bl = families.generate_family("bandlimited", N, seed=3, horizon=H)
     assert np.all(np.asarray(bl.freq) <= 0.8) and np.all(np.asarray(bl.freq) > 0)

@@ -108,6 +108,9 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env)
     assert r.returncode == 0 and "3 × cpu device(s)" in r.stderr, r.stderr[-1000:]
 
 
+# The data-parallel tuning step on PID's job: the batch sharding and the collectives are the same for
+# every controller (tuning/problem.py shard_batch), and PID's gradient compiles in seconds where
+# ANFC's takes ~25 s (three processes compile it here: one device, two devices, two processes).
 GRAD_SCRIPT = r"""
 import json, sys
 import jax
@@ -119,12 +122,12 @@ import numpy as np
 from tuning import config, problem
 from tuning.engine import Engine
 assert jax.device_count() == int(sys.argv[1]), jax.devices()
-c = config.TuneConfig(preset="default", controller="anfc", params="k,phiinf2", horizon=0.2, batch=4, init="start",
-                      val_n=1, val_horizon=0.2)
+c = config.TuneConfig(preset="default", controller="pid", horizon=0.2, batch=4, init="start", val_n=1,
+                      val_horizon=0.2)
 s = config.validate(c)
 pre = s.preset
 eng = Engine(pre, s.settings, log=lambda *_: None, progress=False)
-base = pre.params("anfc")
+base = pre.params("pid")
 obj = eng.objective(base, pre.sim.gain_form, validation=False)
 cases = eng.train_batch(0)
 u = s.space.encode(base)

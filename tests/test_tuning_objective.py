@@ -32,15 +32,15 @@ def _sigs(cases) -> set:
 
 
 @functools.lru_cache(maxsize=None)
-def _job(preset_name="default", params="k,phiinf2,lam1_2", segment=0):
+def _job(preset_name="default", params="k,phiinf2,lam1_2", segment=0, controller="anfc"):
     """(setup, engine, objective on the training horizon, u of the preset) of one small job."""
-    c = config.TuneConfig(preset=preset_name, controller="anfc", params=params, horizon=H, batch=B, val_n=B,
+    c = config.TuneConfig(preset=preset_name, controller=controller, params=params, horizon=H, batch=B, val_n=B,
                           val_horizon=0.5, init="start", segment=segment)
     s = config.validate(c)
     eng = Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
     pre = s.preset
-    obj = eng.objective(pre.params("anfc"), pre.sim.gain_form, validation=False)
-    return s, eng, obj, jnp.asarray(s.space.encode(pre.params("anfc")))
+    obj = eng.objective(pre.params(controller), pre.sim.gain_form, validation=False)
+    return s, eng, obj, jnp.asarray(s.space.encode(pre.params(controller)))
 
 
 # ------------------------------------------------------------------ the case streams
@@ -228,7 +228,10 @@ def test_gradient_matches_central_finite_differences():
 
 @pytest.mark.slow
 def test_two_level_checkpointing_gives_the_same_gradient():
-    s, eng, obj, u = _job()
+    """Segments of 70 samples, each checkpointed (tuning/loss_scan.py), give the one-level gradient.
+    On PID's job: the segmenting wraps the loop's whole carry, the same for every controller, and
+    PID's two gradient programs compile in seconds where ANFC's segmented one took a minute here."""
+    s, eng, obj, u = _job(params="kp,ki,kd", controller="pid")
     cases = eng.train_batch(0)
     (L, _), g = obj.value_and_grad(u, cases)
     seg = problem.make_objective(s.space, obj.static.cfg, s.settings.lc, obj.base, obj.spec, segment=70)

@@ -77,15 +77,20 @@ def _tv_ref_one(ref, J, b, ts):
 
 
 @jax.jit
-def _tv_ref_batch(refs, J, b, ts):
-    return jax.lax.map(lambda r: _tv_ref_one(r, J, b, ts), refs, batch_size=families.PEAK_BLOCK)
+def _tv_ref_block(refs, J, b, ts):
+    return jax.vmap(lambda r: _tv_ref_one(r, J, b, ts))(refs)
 
 
 def tv_reference(refs, model, h: float, n_steps: int) -> np.ndarray:
     """(B,) total variation (N·m) of the rigid-body torque of each stacked reference on the
-    sample grid t_k = k·h, k < n_steps."""
+    sample grid t_k = k·h, k < n_steps. In blocks of ``families.PEAK_BLOCK`` references (the last
+    padded), so one compiled program per grid length serves every batch size."""
     ts = jnp.arange(n_steps) * h
-    return np.asarray(_tv_ref_batch(refs, float(model.J_m + model.J_l), float(model.b_m + model.b_l), ts))
+    B, k = int(np.shape(refs.offset)[0]), families.PEAK_BLOCK
+    padded = families.pad_rows(refs, -(-B // k) * k)
+    J, b = float(model.J_m + model.J_l), float(model.b_m + model.b_l)
+    return np.concatenate([np.asarray(_tv_ref_block(jax.tree_util.tree_map(lambda x: x[i:i + k], padded), J, b, ts))
+                           for i in range(0, B, k)])[:B]
 
 
 @dataclasses.dataclass(frozen=True)

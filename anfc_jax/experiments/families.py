@@ -25,6 +25,7 @@ not depend on how a batch is chunked, and the same (seed, i) always gives the sa
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Sequence
 
 import jax
@@ -97,27 +98,60 @@ def _draw(family: str, rng: np.random.Generator, horizon: float, ramp: float) ->
     raise ValueError(f"unknown reference family {family!r}; choose from {list(FAMILIES)}")
 
 
-def _peaks(ref: RefParams, ts):
-    """(max|ẋ_d|, max|ẍ_d|) on the grid ts, by nested forward-mode AD."""
+PEAK_BLOCK = 16  # references per call of the peak programs
+PEAK_CHUNK = 2048  # grid points per call: one compiled shape for every batch size and horizon
+
+
+def _derivatives(ref: RefParams, ts):
+    """(ẋ_d, ẍ_d) of one reference on the points ts, by nested forward-mode AD."""
     d1 = lambda t: jax.jvp(lambda tt: references.value(ref, tt), (t,), (jnp.ones_like(t),))[1]
     d2 = lambda t: jax.jvp(d1, (t,), (jnp.ones_like(t),))[1]
-    return jnp.max(jnp.abs(jax.vmap(d1)(ts))), jnp.max(jnp.abs(jax.vmap(d2)(ts)))
-
-
-PEAK_BLOCK = 16  # references per vectorised block of the peak search (bounds its memory)
+    return jax.vmap(d1)(ts), jax.vmap(d2)(ts)
 
 
 @jax.jit
-def _batched_peaks(refs, ts):
-    # lax.map over blocks: memory ~ PEAK_BLOCK × len(ts) instead of the whole batch × len(ts)
-    return jax.lax.map(lambda r: _peaks(r, ts), refs, batch_size=PEAK_BLOCK)
+def _peak_block(refs, J, b, ts):
+    """(PEAK_BLOCK, 3): max over ts of |ẋ_d|, |ẍ_d| and |J·ẍ_d + b·ẋ_d| of each reference."""
+    def one(ref, J, b):
+        v, a = _derivatives(ref, ts)
+        return jnp.max(jnp.abs(v)), jnp.max(jnp.abs(a)), jnp.max(jnp.abs(J * a + b * v))
+    return jnp.stack(jax.vmap(one)(refs, J, b), axis=-1)
+
+
+def pad_rows(tree, n: int):
+    """``tree`` (stacked, leading axis B <= n) with its last row repeated up to n rows."""
+    return jax.tree_util.tree_map(
+        lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[-1:], n - np.shape(x)[0], 0)]), tree)
+
+
+def peak_table(refs: RefParams, horizon: float, J=0.0, b=0.0) -> np.ndarray:
+    """(B, 3) max over the grid of ``GRID_DT`` on [0, horizon] of |ẋ_d|, |ẍ_d| and |J·ẍ_d + b·ẋ_d|
+    (J, b: scalars or one per reference) of a stacked batch of references.
+
+    The batch runs in blocks of ``PEAK_BLOCK`` references and the grid in chunks of ``PEAK_CHUNK``
+    points (both padded by repeating their last entry, which leaves a maximum unchanged), so one
+    compiled program serves every batch size and horizon; the maxima are exact, the same as one
+    program over the whole batch and grid.
+    """
+    ts = np.asarray(jnp.linspace(0.0, horizon, int(np.ceil(horizon / GRID_DT)) + 1))
+    B = int(np.shape(refs.offset)[0])
+    nb, nc = -(-B // PEAK_BLOCK), -(-ts.size // PEAK_CHUNK)
+    refs = pad_rows(refs, nb * PEAK_BLOCK)
+    J, b = (pad_rows(np.broadcast_to(np.asarray(x, float), (B,)), nb * PEAK_BLOCK) for x in (J, b))
+    ts = np.concatenate([ts, np.full(nc * PEAK_CHUNK - ts.size, ts[-1])])
+    out = np.empty((nb * PEAK_BLOCK, 3))
+    for i in range(0, nb * PEAK_BLOCK, PEAK_BLOCK):
+        block = jax.tree_util.tree_map(lambda x: x[i:i + PEAK_BLOCK], refs)
+        m = functools.reduce(jnp.maximum, (_peak_block(block, J[i:i + PEAK_BLOCK], b[i:i + PEAK_BLOCK],
+                                                       ts[j:j + PEAK_CHUNK]) for j in range(0, ts.size, PEAK_CHUNK)))
+        out[i:i + PEAK_BLOCK] = np.asarray(m)
+    return out[:B]
 
 
 def peaks(refs: RefParams, horizon: float):
     """Peak speed and acceleration of a stacked batch of references over [0, horizon]."""
-    ts = jnp.linspace(0.0, horizon, int(np.ceil(horizon / GRID_DT)) + 1)
-    v, a = _batched_peaks(refs, ts)
-    return np.asarray(v), np.asarray(a)
+    t = peak_table(refs, horizon)
+    return t[:, 0], t[:, 1]
 
 
 def servo_limits(model: ModelParams, u_max: float) -> Limits:

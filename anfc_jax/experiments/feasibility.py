@@ -15,40 +15,23 @@ part does not, so the factor is (D·u_max − F_c,m − F_c,l) / peak of the uns
 """
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from ..sim import references
-from .families import GRID_DT, PEAK_BLOCK
+from .families import peak_table
 
 
 DEMAND_ROUND = 1e9  # the demand scale is floored to 1e-9: float noise of the peak search stays out of the runs
 
 
-def _peak_torque(ref, J, b, ts):
-    d1 = lambda t: jax.jvp(lambda tt: references.value(ref, tt), (t,), (jnp.ones_like(t),))[1]
-    d2 = lambda t: jax.jvp(d1, (t,), (jnp.ones_like(t),))[1]
-    return jnp.max(jnp.abs(J * jax.vmap(d2)(ts) + b * jax.vmap(d1)(ts)))
-
-
-@jax.jit
-def _batched(refs, J, b, ts):
-    return jax.lax.map(lambda a: _peak_torque(a[0], a[1], a[2], ts), (refs, J, b), batch_size=PEAK_BLOCK)
+def _motion_peak(refs, plants, horizon: float) -> np.ndarray:
+    """max_t |(J_m + J_l)·ẍ_d + (b_m + b_l)·ẋ_d| of each stacked reference on the matching stacked plant."""
+    f = lambda name: np.asarray(getattr(plants, name), float)
+    return peak_table(refs, horizon, f("J_m") + f("J_l"), f("b_m") + f("b_l"))[:, 2]
 
 
 def required_torque(refs, plants, horizon: float) -> np.ndarray:
     """u_req (N·m) of each stacked reference on the matching stacked truth plant."""
-    ts = jnp.linspace(0.0, horizon, int(np.ceil(horizon / GRID_DT)) + 1)
-    f = lambda name: jnp.asarray(np.asarray(getattr(plants, name), float))
-    peak = _batched(refs, f("J_m") + f("J_l"), f("b_m") + f("b_l"), ts)
-    return np.asarray(peak) + np.asarray(plants.Fc_m, float) + np.asarray(plants.Fc_l, float)
-
-
-def _motion_peak(refs, plants, horizon: float) -> np.ndarray:
-    ts = jnp.linspace(0.0, horizon, int(np.ceil(horizon / GRID_DT)) + 1)
-    f = lambda name: jnp.asarray(np.asarray(getattr(plants, name), float))
-    return np.asarray(_batched(refs, f("J_m") + f("J_l"), f("b_m") + f("b_l"), ts))
+    return _motion_peak(refs, plants, horizon) + np.asarray(plants.Fc_m, float) + np.asarray(plants.Fc_l, float)
 
 
 def scale_to_demand(refs, plants, horizon: float, demand: float, where: str = "--demand"):
