@@ -243,9 +243,13 @@ def test_two_level_checkpointing_gives_the_same_gradient():
 
 @pytest.mark.slow
 def test_diverging_start_gives_finite_loss_and_gradient():
-    """The paper preset diverges within ~0.1 s: loss and gradient stay finite, every run costs
-    more than the cap."""
-    s, eng, obj, u = _job("paper")
+    """The paper's printed gains k = (2, 4, 8, 3) diverge (SPEC.md; here in the default job's
+    program, which the tests above compiled): loss and gradient stay finite, every run costs more
+    than the cap."""
+    s, eng, obj, u = _job()
+    u = u.at[:4].set(np.log([2.0, 4.0, 8.0, 3.0]))  # k1..k4 are the first entries, log-encoded
+    assert [e.name for e in s.space.entries][:4] == ["k1", "k2", "k3", "k4"]
+    np.testing.assert_allclose(np.asarray(obj.params(u).k), [2.0, 4.0, 8.0, 3.0], rtol=1e-12)
     cases = eng.train_batch(0)
     (L, parts), g = obj.value_and_grad(u, cases)
     assert float(parts["diverged_runs"]) == B  # every run diverges
