@@ -152,12 +152,16 @@ def test_measure_ratio_with_a_fake_clock(monkeypatch):
 
 # two chunks of 20: each holds one block of every (family, plant kind) pair, so both chunks have
 # one static structure and share one compiled held-out program per controller (24 cases in
-# chunks of 8 had three structures, three programs per controller)
+# chunks of 8 had three structures, three programs per controller). Two controllers, ANFC and PID
+# (--controllers): every stage runs per controller the same way, and ANC's tuning programs (its
+# gradient takes ~25 s to compile) would add a third of the study's time and nothing it checks
 N, CHUNK = 40, 20
+CTLS = ("anfc", "pid")
 
 
 def _argv(out, *extra):
-    return ["study", "--quick", "--n", str(N), "--out", str(out), "--chunk", str(CHUNK), "--no-progress", *extra]
+    return ["study", "--quick", "--n", str(N), "--out", str(out), "--chunk", str(CHUNK), "--no-progress",
+            "--controllers", ",".join(CTLS), *extra]
 
 
 @pytest.fixture(scope="module")
@@ -177,7 +181,7 @@ def test_study_json_has_exactly_the_interface_shape(quick):
     out, doc = quick
     base = presets.load("default")
     assert set(doc) == {"controllers", "paired"}
-    assert tuple(doc["controllers"]) == controllers.names()
+    assert tuple(doc["controllers"]) == CTLS
     for ctl, d in doc["controllers"].items():
         assert set(d) == {"tuned_preset", "budget_used", "heldout"}
         assert set(d["heldout"]) == {"violation_rate_runs", "violation_share_samples", "max_abs_e1_p50",
@@ -186,7 +190,7 @@ def test_study_json_has_exactly_the_interface_shape(quick):
         assert [float(getattr(tp.spec, f)[0]) for f in ("phi0", "phiinf", "a")] == \
             [float(getattr(base.spec, f)[0]) for f in ("phi0", "phiinf", "a")]
         assert f"({ctl}, start " in tp.description and "budget 400 rollouts" in tp.description
-    assert set(doc["paired"]) == {"anfc-anc", "anfc-pid", "anc-pid"}
+    assert set(doc["paired"]) == {"anfc-pid"}
     for metrics in doc["paired"].values():
         assert set(metrics) == {"max_abs_e1", "rms_e1", "violation_share", "tv_u"}
         for s in metrics.values():
@@ -208,7 +212,7 @@ def test_heldout_and_paired_numbers_from_runs_csv(quick):
     col = {c: {k: np.array([float(r[k]) for r in sorted((r for r in rows if r["controller"] == c),
                                                            key=lambda r: r["case"])])
                for k in ("rms_e1", "max_abs_e1", "tv_u", "violation_fraction", "diverged")}
-           for c in controllers.names()}
+           for c in CTLS}
     for c, h in ((c, d["heldout"]) for c, d in doc["controllers"].items()):
         live = col[c]["diverged"] == 0
         assert h["diverged"] == int(np.sum(~live))
@@ -251,7 +255,7 @@ def test_heldout_uses_the_written_tuned_presets(quick):
     base = presets.load("default")
     refs, plants, _ = study_eval.cases(base, ho, np.array([3]))
     spec = presets.load(str(out / "tuned_anfc.toml")).spec
-    for ctl in controllers.names():
+    for ctl in CTLS:
         tp = presets.load(str(out / f"tuned_{ctl}.toml"))
         cfg = base.sim.replace(horizon=ho.horizon, transient=ho.transient, gain_form=tp.sim.gain_form,
                                recovery=tp.sim.recovery, record=False)
@@ -314,7 +318,7 @@ def test_resume_after_interruption_gives_the_same_numbers(quick, tmp_path):
     cfg = study_cli.config_from_args(anfc_main.build_parser().parse_args(argv))
 
     def hook(stage):
-        if stage.startswith("anc:adam:"):  # the first Adam checkpoint of the second controller
+        if stage.startswith("pid:adam:"):  # the first Adam checkpoint of the second controller
             raise _Interrupt(stage)
 
     with pytest.raises(_Interrupt):
@@ -340,6 +344,9 @@ def test_resume_after_interruption_gives_the_same_numbers(quick, tmp_path):
     (["--budget-seconds", "5", "--budget-rollouts", "50"], "not allowed with"),
     (["--preset", "nope"], "unknown preset"),
     (["--grad-cost-ratio", "foo=2"], "controller must be one of"),
+    (["--controllers", "anfc,foo"], "--controllers: unknown controller 'foo'"),
+    (["--controllers", "pid"], "--controllers must name at least two"),
+    (["--controllers", "pid,pid"], "--controllers: each controller at most once"),
 ])
 def test_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, extra, msg):
     out = tmp_path / "bad"

@@ -22,6 +22,7 @@ from anfc_jax import files
 from anfc_jax.config import presets
 from anfc_jax.config.fields import integer, number
 from anfc_jax.experiments import plant_draws
+from anfc_jax.experiments.names import check_controllers
 from anfc_jax.sim import controllers
 
 from . import study_budget, study_eval, study_report, study_tune
@@ -54,6 +55,12 @@ class StudyConfig:
     grad_cost_ratio: tuple = ()  # ((controller, ρ), ...): charge these ratios instead of measuring
     quick: bool = False
     dtype: str = "float64"
+    controllers: tuple = ()  # the controllers to tune and compare, in registry order; () = every one
+
+    @property
+    def names(self) -> tuple:
+        """The study's controllers (registry order)."""
+        return check_controllers("--controllers", self.controllers) if self.controllers else controllers.names()
 
     def resolved(self) -> "StudyConfig":
         """--quick replaces the sizes by tiny ones (n and a budget given stay); the default budget."""
@@ -77,6 +84,12 @@ def validate(c: StudyConfig):
         v = getattr(c, name)
         if v is not None or name not in ("heldout_horizon", "val_horizon"):
             rule.check(FLAGS.get(name, "--" + name.replace("_", "-")), v)
+    try:
+        names = c.names  # --controllers: registered names, each once
+    except ValueError as exc:
+        raise ValueError(str(exc) if str(exc).startswith("--controllers") else f"--controllers: {exc}") from None
+    if c.controllers and len(names) < 2:
+        raise ValueError(f"--controllers must name at least two controllers to pair, got {','.join(c.controllers)!r}")
     for ctl, rho in c.grad_cost_ratio:
         controllers.check(ctl, "--grad-cost-ratio: controller")
         number("> 0").check(f"--grad-cost-ratio {ctl}", rho)
@@ -113,7 +126,7 @@ def tune_settings(c: StudyConfig, budget, ho) -> study_tune.TuneSettings:
 
 def config_record(c: StudyConfig, pre, ho) -> dict:
     return {"kind": "anfc-study", "config": dataclasses.asdict(c), "preset": presets.to_dict(pre),
-            "heldout": dataclasses.asdict(ho), "controllers": list(controllers.names())}
+            "heldout": dataclasses.asdict(ho), "controllers": list(c.names)}
 
 
 def _check_dir(out: str, record: dict, resume: bool) -> None:
@@ -174,7 +187,7 @@ def _run_locked(c, out, pre, budget, ho, record, fresh, created, resume, chunk, 
     if fresh:
         files.write_json(os.path.join(out, CONFIG), record)
     ts = tune_settings(c, budget, ho)
-    ctls = controllers.names()
+    ctls = c.names
     try:  # every controller's start and measured costs first: a budget too small stops here
         for ctl in ctls:
             study_tune.prepare_controller(ctl, pre, ts, out, hook=hook, log=log, progress=progress)

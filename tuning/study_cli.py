@@ -2,7 +2,7 @@
 ``anfc.commands`` (``anfc_jax`` never imports ``tuning``).
 
     anfc study --n N (--budget-seconds S | --budget-rollouts R) --out DIR [--preset P]
-               [--resume] [--quick]
+               [--resume] [--quick] [--controllers A,B,...]
 
 Bad input prints one line and exits with status 2 before anything is written.
 """
@@ -71,6 +71,9 @@ def register(subparsers) -> None:
       help="charge Adam steps at these t(grad)/t(forward) ratios instead of measuring them (to repeat a "
            "study's budget exactly: take them from its study.json); one number applies to all")
     a("--chunk", type=int, default=None, help="held-out cases per chunk (default: sized to memory)")
+    a("--controllers", type=lambda v: tuple(x.strip() for x in v.split(",")), default=(), metavar="A,B,...",
+      help="the controllers to tune and pair, at least two (default: every registered one: "
+           "anfc, anc, pid)")
     a("--dtype", default=d.dtype, choices=("float32", "float64"))
     a("--no-progress", action="store_true", help="no progress bars")
     a("--no-figures", action="store_true", help="tables only")
@@ -89,7 +92,8 @@ def config_from_args(args) -> study_mod.StudyConfig:
                                  train_batch=args.train_batch, train_horizon=args.train_horizon,
                                  val_n=args.val_n, val_horizon=args.val_horizon,
                                  heldout_horizon=args.horizon, popsize=args.popsize,
-                                 grad_cost_ratio=args.grad_cost_ratio, quick=args.quick, dtype=args.dtype)
+                                 grad_cost_ratio=args.grad_cost_ratio, quick=args.quick, dtype=args.dtype,
+                                 controllers=args.controllers)
 
 
 def cmd_study(args) -> int:
