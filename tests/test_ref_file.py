@@ -104,3 +104,156 @@ def test_file_reference_reproduces_the_analytic_sine_run(tmp_path):
         assert np.max(d) < tol_all and np.max(d[2000:]) < tol_late, (derivative, np.max(d), np.max(d[2000:]))
         assert float(res.metrics["max_abs_e1_after"]) == pytest.approx(float(ana.metrics["max_abs_e1_after"]),
                                                                         rel=1e-4)
+
+
+# ------------------------------------------------------------- anfc compare / anfc-tune --reference-file
+
+def _family_sine_file(path, T, h, seed=0):
+    """Case 0 of the sine family (default preset's limits and ramp-in) as a file on a grid of step h, with
+    its exact derivatives; returns the reference."""
+    import jax
+
+    from anfc_jax.experiments import families
+
+    pre = presets.get("default")
+    refs, _ = families.generate([0], ("sine",), seed, T, pre.ramp, families.limits_of(pre))
+    one = jax.tree_util.tree_map(lambda a: np.asarray(a)[0], refs)
+    t = np.arange(int(round(T / h)) + 1) * h
+    x, v, a = (np.asarray(q) for q in references.value_and_derivatives(one, t))
+    path.write_text(data.csv_text({"t": t, "x_d": x, "xd_dot": v, "xd_ddot": a}, fmt="%.17g"))
+    return one
+
+
+def _rest_cols(T=3.0, h=1e-2, A0=0.1):
+    """x_d = A0·(1 − cos ωt): starts at rest inside every funnel of the default preset."""
+    t = np.arange(int(round(T / h)) + 1) * h
+    w = 2 * np.pi / P
+    return {"t": t, "x_d": A0 * (1 - np.cos(w * t)), "xd_dot": A0 * w * np.sin(w * t),
+            "xd_ddot": A0 * w * w * np.cos(w * t)}
+
+
+def test_compare_cases_run_the_file(tmp_path):
+    """With a reference file, case i is (the file, plant draw i of one "family"): the table stacked per
+    case and cut to the horizon, family 'file', the plant kinds cycling with i; the fingerprint holds
+    the table's digest."""
+    from anfc_jax.experiments import compare
+
+    f = tmp_path / "x_d.csv"
+    cols = _rest_cols()
+    f.write_text(data.csv_text(cols))
+    r = compare.resolve(compare.CompareConfig(n=4, horizon=1.0, reference_file=str(f)))
+    refs, plants, meta = compare.case_inputs(r, np.arange(4))
+    assert isinstance(refs, ref_table.TableRef) and refs.x.shape == (4, 103)  # 1 s of a 10 ms grid + 3 points
+    np.testing.assert_array_equal(refs.x[3], r.table.x[:103])
+    assert [m["family"] for m in meta] == ["file"] * 4
+    assert [m["plant_kind"] for m in meta] == list(compare.plant_draws.PLANT_KINDS[:4])
+    d = compare.config_dict(r)
+    assert d["reference_file"] == {"path": str(f), "sha256": ref_table.digest(r.table)}
+    f.write_text(data.csv_text({**cols, "x_d": 1.01 * cols["x_d"]}))
+    r2 = compare.resolve(compare.CompareConfig(n=4, horizon=1.0, reference_file=str(f)))
+    assert compare.config_dict(r2)["reference_file"]["sha256"] != d["reference_file"]["sha256"]
+
+
+def test_trim_keeps_every_value_up_to_the_horizon():
+    tr = ref_table.from_columns(_sine_cols(T=3.0, h=1e-2), "x")
+    cut = ref_table.trim(tr, 1.0)
+    tq = np.linspace(0.0, 1.01, 1011)
+    for a, b in zip(references.value_and_derivatives(tr, tq), references.value_and_derivatives(cut, tq)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _bad_files(tmp_path):
+    short = tmp_path / "short.csv"
+    short.write_text(data.csv_text(_sine_cols(T=0.5)))
+    nan = tmp_path / "nan.csv"
+    cols = _sine_cols(T=3.0)
+    cols["x_d"][20] = np.nan
+    nan.write_text(data.csv_text(cols))
+    off = tmp_path / "off.csv"  # starts 1 rad away from the plant at rest: outside ANFC's first funnel
+    off.write_text(data.csv_text({**_sine_cols(T=3.0), "x_d": 1.0 + _sine_cols(T=3.0)["x_d"]}))
+    return [(short, "the reference file ends at t = 0.5 s, before the horizon"),
+            (nan, "column 'x_d' row 21: nan is not a finite number"),
+            (off, "x_d(0) = 1 rad with the plant at rest: initial error e1(0)"),
+            (tmp_path / "none.csv", "none.csv")]
+
+
+def test_compare_bad_reference_file_exits_2_writing_nothing(tmp_path, capsys):
+    from anfc_jax.cli import batch as batch_cli
+
+    good = tmp_path / "good.csv"
+    good.write_text(data.csv_text(_sine_cols(T=3.0)))
+    cases = [([str(f)], msg) for f, msg in _bad_files(tmp_path)]
+    cases.append(([str(good), "--families", "sine"], "--families does not apply with --reference-file"))
+    cases.append(([str(good), "--demand", "1.5"], "--demand does not apply with --reference-file"))
+    for extra, msg in cases:
+        out = tmp_path / "out"
+        argv = ["compare", "--n", "2", "--horizon", "1", "--out", str(out), "--reference-file", *extra]
+        assert batch_cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("anfc: error: ") and msg in err and len(err.strip().splitlines()) == 1, err
+        assert not out.exists()
+
+
+def test_tune_bad_reference_file_exits_2_writing_nothing(tmp_path, capsys):
+    from tuning import cli as tune_cli
+
+    good = tmp_path / "good.csv"
+    good.write_text(data.csv_text(_sine_cols(T=3.0)))
+    base = ["--controller", "anfc", "--horizon", "1", "--val-horizon", "1", "--holdout-horizon", "1"]
+    cases = [(base + ["--reference-file", str(f)], msg) for f, msg in _bad_files(tmp_path)]
+    cases.append((base[:-1] + ["5", "--reference-file", str(good)],
+                  "before the horizon --holdout-horizon (default: the preset's sim.horizon) = 5 s"))
+    cases.append((base + ["--reference-file", str(good), "--families", "sine"], "--families does not apply"))
+    for argv, msg in cases:
+        out = tmp_path / "out"
+        assert tune_cli.main(argv + ["--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("anfc-tune: error: ") and msg in err and len(err.strip().splitlines()) == 1, err
+        assert not out.exists()
+
+
+@pytest.mark.slow
+def test_compare_file_reproduces_the_analytic_family_sine(tmp_path):
+    """Case 0 of the sine family written on a 5 ms grid (with its derivatives): ``anfc compare
+    --reference-file`` gives case 0's metrics of ``--families sine`` for all three controllers to the
+    Hermite interpolation's accuracy, and case 1 runs the file on plant draw 1 of the analytic run."""
+    import csv
+
+    from anfc_jax.cli import batch as batch_cli
+
+    f = tmp_path / "x_d.csv"
+    _family_sine_file(f, T=1.0, h=5e-3)
+    common = ["compare", "--n", "2", "--horizon", "1", "--no-figures", "--no-progress"]
+    assert batch_cli.main(common + ["--families", "sine", "--out", str(tmp_path / "a")]) == 0
+    assert batch_cli.main(common + ["--reference-file", str(f), "--out", str(tmp_path / "f")]) == 0
+    rows = {d: {(r["controller"], r["case"]): r for r in csv.DictReader(open(tmp_path / d / "runs.csv"))}
+            for d in ("a", "f")}
+    for ctl in ("anfc", "anc", "pid"):
+        a, b = rows["a"][(ctl, "0")], rows["f"][(ctl, "0")]
+        assert (a["family"], b["family"], a["plant_kind"], b["plant_kind"]) == ("sine", "file", "nominal", "nominal")
+        # measured: the e1 figures within 5e-7, the torque figures within 7e-5 (ẍ_d, piecewise linear
+        # between the 5 ms grid points, drives the feed-forward; on a 1 ms grid all agree to 1e-11)
+        for key, rel in (("max_abs_e1", 2e-6), ("rms_e1", 2e-6), ("max_abs_e1_after", 2e-6), ("tv_u", 3e-4),
+                         ("rms_du", 3e-4), ("peak_abs_u", 3e-4), ("u_req", 3e-4)):
+            assert float(b[key]) == pytest.approx(float(a[key]), rel=rel), (ctl, key)
+        assert float(a["max_abs_e1"]) > 1e-3  # a run that tracks something
+        a1, b1 = rows["a"][(ctl, "1")], rows["f"][(ctl, "1")]
+        assert a1["plant_kind"] == b1["plant_kind"] == "perturbed" and a1["J_l"] == b1["J_l"]
+
+
+@pytest.mark.slow
+def test_tune_runs_a_tiny_job_on_a_file_reference(tmp_path):
+    import json
+
+    from tuning import cli as tune_cli
+
+    f = tmp_path / "x_d.csv"
+    _family_sine_file(f, T=1.0, h=1e-3)
+    out = tmp_path / "out"
+    argv = ["--reference-file", str(f), "--controller", "pid", "--steps", "2", "--batch", "2", "--val-n", "2",
+            "--val-every", "1", "--horizon", "0.5", "--val-horizon", "1", "--holdout", "2",
+            "--holdout-horizon", "1", "--no-figures", "--quiet", "--out", str(out)]
+    assert tune_cli.main(argv) == 0
+    h = json.loads((out / "history.json").read_text())
+    assert h["config"]["reference_file"]["path"] == str(f) and len(h["config"]["reference_file"]["sha256"]) == 64
+    assert (out / "tuned.toml").exists() and h["holdout"]

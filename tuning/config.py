@@ -67,6 +67,7 @@ class TuneConfig:
     cvar_alpha: float = 0.25
     segment: int = 0  # samples per checkpoint segment (0 = one level)
     truncate: float = 0.0  # s, truncated-backprop window (0 = full horizon)
+    reference_file: Optional[str] = None  # CSV/NPZ (t, x_d[, xd_dot[, xd_ddot]]): every case runs it (None: families)
     # not part of the fingerprint (they do not change the optimisation):
     checkpoint_every: int = 10
     holdout: int = 256
@@ -86,7 +87,7 @@ REPORT_ONLY = ("checkpoint_every", "holdout", "holdout_horizon", "baseline", "ti
 
 RULES = {
     "preset": string(), "params": string(), "bounds": string(), "weights": string(), "constraints": string(),
-    "families": string(), "plants": string(), "controller": string(),
+    "families": string(), "plants": string(), "controller": string(), "reference_file": string(),
     "steps": integer(">= 1"), "batch": integer(">= 1"), "val_n": integer(">= 1"), "val_every": integer(">= 1"),
     "popsize": integer(">= 2", note="CMA-ES"), "checkpoint_every": integer(">= 1"), "holdout": integer(">= 1"),
     "segment": integer(">= 0"), "patience": integer(">= 0"), "global_generations": integer(">= 0"),
@@ -157,7 +158,7 @@ def validate(c: TuneConfig) -> Setup:
     c = c.replace(**{k: m[getattr(c, k)] for k, m in ALIASES.items() if getattr(c, k) in m})
     for name, rule in RULES.items():
         v = getattr(c, name)
-        if v is not None or name not in ("params", "lr", "val_horizon", "holdout_horizon"):
+        if v is not None or name not in ("params", "lr", "val_horizon", "holdout_horizon", "reference_file"):
             rule.check(flag_name(name), v)
     controllers.check(c.controller, "--controller")
     fams = _names(c.families, "--families", families.check_families)
@@ -174,6 +175,7 @@ def validate(c: TuneConfig) -> Setup:
             raise ValueError(f"{what} must be at least one sample ({h} s), got {T!r}")
     if c.truncate and c.truncate < h:
         raise ValueError(f"--truncate must be >= one sample h = {h} s, got {c.truncate!r}")
+    table = None if c.reference_file is None else load_reference(c, pre, val_h)
     sp = space_mod.make_space(c.controller, c.params, space_mod.parse_bounds(c.bounds))
     surfaces = (1.0, 1.0, 1.0, 1.0) if entry.own_funnel else (1.0, 0.0, 0.0, 0.0)
     lc = parse_weights(c.weights, LossConfig()).replace(
@@ -191,8 +193,28 @@ def validate(c: TuneConfig) -> Setup:
         global_stage=c.global_stage, global_generations=c.global_generations, init=c.init, batch=c.batch,
         horizon=float(c.horizon), val_n=c.val_n, val_horizon=val_h, seed=c.seed, fixed=c.data == "fixed",
         families=fams, kinds=kinds, variation_pct=float(c.plant_variation), segment=seg,
-        truncate=bool(c.truncate))
+        truncate=bool(c.truncate), table=table)
     return Setup(c, pre, st)
+
+
+def load_reference(c: TuneConfig, pre, val_h: float):
+    """The --reference-file table, checked: it covers the training, validation and held-out horizons,
+    and (a controller with its own funnels) starts inside the preset's funnels with the plant at rest."""
+    from anfc_jax.sim import ref_table
+    from anfc_jax.sim.rollout import check_initial_errors
+
+    where = f"--reference-file {c.reference_file!r}"
+    table = ref_table.load(c.reference_file, "--reference-file")
+    hold_h = float(pre.sim.horizon if c.holdout_horizon is None else c.holdout_horizon)
+    for name, T in (("--horizon", float(c.horizon)), ("--val-horizon", val_h), ("--holdout-horizon", hold_h)):
+        default = "" if name == "--horizon" else " (default: the preset's sim.horizon)"
+        ref_table.check_covers(table, T, where, name + default, f"shorten {name} or extend the file")
+    if controllers.get(c.controller).own_funnel:
+        try:
+            check_initial_errors(pre.params(c.controller), table, pre.sim, where=c.controller)
+        except ValueError as exc:
+            raise ValueError(f"{where}: x_d(0) = {float(table.x[0]):g} rad with the plant at rest: {exc}") from None
+    return table
 
 
 def fingerprint(s: Setup) -> dict:
@@ -203,6 +225,11 @@ def fingerprint(s: Setup) -> dict:
     d["lr"] = s.settings.adam.lr
     d["val_horizon"] = s.settings.val_horizon
     d["format"] = FORMAT
+    if s.cfg.reference_file is None:
+        d.pop("reference_file")  # the fingerprint of a job without a file is what it was before the option
+    else:
+        from anfc_jax.sim import ref_table
+        d["reference_file"] = {"path": s.cfg.reference_file, "sha256": ref_table.digest(s.settings.table)}
     return d
 
 

@@ -18,6 +18,10 @@ Sensor noise paths are disjoint between the three: the noise of a run is a pure 
 (the sensor's seed, the run's index), and the indices are training ``TRAIN_NOISE + i``,
 validation ``VAL_NOISE + i``, held-out ``i`` (the batch engine's, as ``anfc compare``).
 
+With a reference file (``anfc-tune --reference-file``, ``Stream.table``) every case of the three
+sets runs that one reference (``ref_table.batch``); the cases then differ in their plant draws
+(the kinds cycle with i) and noise paths, the seeds and offsets as above.
+
 Each case also carries its effort reference: ``tv_ref``, the total variation of the torque the
 rigid-body model needs for the reference, Σ_k |u_ff(t_k+1) − u_ff(t_k)| with
 u_ff = (J_m + J_l)·ẍ_d + (b_m + b_l)·ẋ_d of the preset's [model], and ``tv_budget``, the run's
@@ -34,7 +38,7 @@ import numpy as np
 
 from anfc_jax.experiments import families, plant_draws
 from anfc_jax.experiments.engine import run_sensors
-from anfc_jax.sim import references
+from anfc_jax.sim import ref_table, references
 from anfc_jax.sim.rollout import narrow
 
 VAL_SEED_OFFSET = 500_009
@@ -100,16 +104,21 @@ class Stream:
     kinds: tuple = plant_draws.PLANT_KINDS
     variation_pct: float = 20.0
     fixed: bool = False  # every step gets the same batch (cases 0..B−1)
+    table: Any = dataclasses.field(default=None, compare=False, repr=False)  # ref_table.TableRef: every
+    # case runs it instead of the families (None: the families)
 
     @property
     def n_families(self) -> int:
-        return len(self.families)
+        return 1 if self.table is not None else len(self.families)
 
     def cases(self, indices) -> Cases:
         """The cases ``indices`` (host arrays, budgets unset)."""
         idx = [int(i) for i in indices]
         pre = self.preset
-        refs, _ = families.generate(idx, self.families, self.seed, self.horizon, pre.ramp, limits=limits_of(pre))
+        if self.table is not None:
+            refs = ref_table.batch(self.table, len(idx), self.horizon)
+        else:
+            refs, _ = families.generate(idx, self.families, self.seed, self.horizon, pre.ramp, limits=limits_of(pre))
         plants, _ = plant_draws.generate(idx, self.kinds, pre.plant, self.variation_pct, self.seed, self.horizon,
                                          n_families=self.n_families)
         sens = None if pre.sim.sensor.ideal else run_sensors(pre.sensor_params(), self.noise_base + np.asarray(idx))

@@ -75,6 +75,7 @@ class Settings:
     variation_pct: float = 20.0
     segment: int = 0
     truncate: bool = False
+    table: Any = dataclasses.field(default=None, compare=False, repr=False)  # --reference-file (ref_table.TableRef)
 
     @property
     def own_funnel(self) -> bool:
@@ -98,7 +99,7 @@ class Engine:
 
     def __init__(self, preset, s: Settings, log: Callable = print, progress: bool = True):
         self.preset, self.s, self.log, self.progress = preset, s, log, progress
-        kw = dict(families=s.families, kinds=s.kinds, variation_pct=s.variation_pct)
+        kw = dict(families=s.families, kinds=s.kinds, variation_pct=s.variation_pct, table=s.table)
         self.stream = data.training_stream(preset, s.seed, s.horizon, fixed=s.fixed, **kw)
         self.val_cases = data.validation_set(preset, s.seed, s.val_n, s.val_horizon, **kw)
         sim = preset.sim.replace(record=False, remat=False)

@@ -128,7 +128,7 @@ def holdout_cases(job: Job) -> tuple[data.Cases, float]:
     T = float(s.preset.sim.horizon if c.holdout_horizon is None else c.holdout_horizon)
     st = s.settings
     hs = data.holdout_stream(s.preset, c.seed, T, families=st.families, kinds=st.kinds,
-                             variation_pct=st.variation_pct)
+                             variation_pct=st.variation_pct, table=st.table)
     return hs.cases(range(c.holdout)), T
 
 

@@ -55,13 +55,18 @@ def _common(p: argparse.ArgumentParser) -> None:
 def register(subparsers) -> None:
     c = subparsers.add_parser("compare", help="ANFC vs ANC vs PID over many references and plant draws",
                               description="Run ANFC, ANC and PID on the same N seeded references and plant "
-                                          "draws; write runs.csv, summary.{json,csv,md} and figures.")
+                                          "draws (or every case on one reference from --reference-file); write runs.csv, "
+                                          "summary.{json,csv,md} and figures.")
     c.add_argument("--n", type=int, default=4096, help="number of cases (reference × plant draw), default 4096")
     c.add_argument("--preset-anfc", default="default", help="preset name or TOML path for ANFC (default: default)")
     c.add_argument("--preset-anc", default="default", help="preset name or TOML path for ANC")
     c.add_argument("--preset-pid", default="default", help="preset name or TOML path for PID")
     c.add_argument("--families", type=_csv_list(families.FAMILIES, "reference family"),
-                   default=families.FAMILIES, help=f"comma list of {','.join(families.FAMILIES)} (default: all)")
+                   default=None, help=f"comma list of {','.join(families.FAMILIES)} (default: all)")
+    c.add_argument("--reference-file", default=None, metavar="FILE",
+                   help="every case runs this reference instead of the families: CSV (.csv.gz too) or NPZ with "
+                        "columns t, x_d [, xd_dot [, xd_ddot]] (s, rad, rad/s, rad/s²), covering the horizon; "
+                        "the cases differ in their plant draws and noise paths (docs/identify.md)")
     c.add_argument("--plants", type=_csv_list(plant_draws.PLANT_KINDS, "plant draw"),
                    default=plant_draws.PLANT_KINDS,
                    help=f"comma list of {','.join(plant_draws.PLANT_KINDS)} (default: all)")
@@ -100,12 +105,17 @@ def cmd_compare(args) -> int:
         raise ValueError(f"--worst must be >= 0, got {args.worst}")
     if args.chunk is not None:
         CHUNK.check("--chunk", args.chunk)
+    if args.reference_file is not None:
+        for flag, v in (("--families", args.families), ("--ramp", args.ramp), ("--demand", args.demand or None)):
+            if v is not None:
+                raise ValueError(f"{flag} does not apply with --reference-file (every case runs the file as it is)")
     distributed.settings(args)  # checks the process arguments before anything starts
     enable_x64(args.dtype)
     distributed.initialize(args)
     cfg = compare.CompareConfig(
         n=args.n, presets=(args.preset_anfc, args.preset_anc, args.preset_pid),
-        families=tuple(args.families), plants=tuple(args.plants), variation_pct=args.plant_variation,
+        families=tuple(args.families or families.FAMILIES), reference_file=args.reference_file,
+        plants=tuple(args.plants), variation_pct=args.plant_variation,
         seed=args.seed, horizon=args.horizon, transient=args.transient, ramp=args.ramp, dtype=args.dtype,
         demand=args.demand, div_error=args.div_error)
     r = compare.resolve(cfg)

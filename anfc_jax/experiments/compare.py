@@ -7,6 +7,12 @@ limits ``families.limits_of``, load steps as a share of its u_max). All three co
 share one sample time, horizon and divergence rule (the ANFC preset's ``[sim]``); each keeps
 its own preset's gain form, recovery switch, gains and nominal model. Violations of every
 controller are counted against the ANFC preset's first funnel F1.
+
+With a reference file (``--reference-file``, ``ref_table``) every case runs that one reference:
+case i = (the file's x_d, plant draw ``plant_draws.generate`` case i with one "family", so the
+plant kinds cycle with i), each case with its own sensor-noise path; the file must cover the
+horizon and start inside the ANFC preset's funnels, and the ramp-in and the torque-demand axis do
+not apply (the file is the reference). The family column reads ``file``.
 """
 from __future__ import annotations
 
@@ -20,7 +26,7 @@ import numpy as np
 from .. import __version__
 from ..config import presets
 from . import batch, families, feasibility, plant_draws, setup, stats
-from ..sim import controllers
+from ..sim import controllers, ref_table
 from ..config.fields import integer, number
 
 CONTROLLERS = controllers.names()
@@ -48,6 +54,7 @@ class CompareConfig:
     demand: tuple = ()  # torque demands D: each of the n references scaled to u_req = D·u_max (() = off)
     div_error: Optional[float] = None  # rad, the divergence rule's |e1| bound; None = the ANFC preset's (inf
     # with demand: a lag of rad is what an infeasible reference forces, not a divergence)
+    reference_file: Optional[str] = None  # CSV/CSV.gz/NPZ (t, x_d[, xd_dot[, xd_ddot]]): every case runs it
 
 
 # the torque-demand axis (``--demand``): extra columns of every row
@@ -61,6 +68,12 @@ class Resolved:
     sims: dict  # controller -> SimConfig
     horizon: float
     ramp: float
+    table: Optional[ref_table.TableRef] = None  # the --reference-file reference (None: the families)
+
+    @property
+    def n_families(self) -> int:
+        """Reference "families" the plant kinds cycle over (1 with a reference file)."""
+        return 1 if self.table is not None else len(self.cfg.families)
 
     @property
     def n_cases(self) -> int:
@@ -106,7 +119,26 @@ def resolve(c: CompareConfig) -> Resolved:
         sims = {k: v.replace(div_error=float(c.div_error)) for k, v in sims.items()}
     if c.demand:
         sims = {k: v.replace(demand=True) for k, v in sims.items()}
-    return Resolved(c, loaded, sims, horizon, ramp)
+    table = None if c.reference_file is None else load_reference(c.reference_file, loaded["anfc"], sims["anfc"],
+                                                                  horizon, bool(c.demand))
+    return Resolved(c, loaded, sims, horizon, ramp, table)
+
+
+def load_reference(path: str, anfc, sim, horizon: float, demand: bool = False) -> ref_table.TableRef:
+    """The --reference-file table, checked: it covers the horizon and starts inside the ANFC
+    preset's funnels (x0 = 0, as every case); no torque-demand axis (it scales analytic terms)."""
+    from ..sim.rollout import check_initial_errors
+
+    where = "--reference-file"
+    if demand:
+        raise ValueError(f"{where}: --demand scales the families' references; a reference file is run as it is")
+    table = ref_table.load(path, where)
+    ref_table.check_covers(table, horizon, f"{where} {path!r}", "--horizon (or the ANFC preset's sim.horizon)")
+    try:
+        check_initial_errors(anfc.params("anfc"), table, sim, where="--preset-anfc anfc")
+    except ValueError as exc:
+        raise ValueError(f"{where} {path!r}: x_d(0) = {float(table.x[0]):g} rad with the plant at rest: {exc}") from None
+    return table
 
 
 def check_demands(demands) -> tuple:
@@ -127,7 +159,9 @@ def config_dict(r: Resolved) -> dict:
             "dtype": c.dtype, **({"demand": list(c.demand)} if c.demand else {}),
             "sims": {k: dataclasses.asdict(v) for k, v in r.sims.items()},
             "presets": {k: presets.to_dict(p) for k, p in r.loaded.items()},
-            "bounds": _bounds(r.limits)}
+            "bounds": _bounds(r.limits),
+            **({"reference_file": {"path": c.reference_file, "sha256": ref_table.digest(r.table)}}
+               if r.table is not None else {})}
 
 
 def _bounds(lim: families.Limits) -> dict:
@@ -145,9 +179,12 @@ def case_inputs(r: Resolved, idx):
     c = r.cfg
     idx = np.asarray(idx, dtype=int)
     base = idx % c.n if c.demand else idx
-    refs, fams = families.generate(base, c.families, c.seed, r.horizon, r.ramp, r.limits)
+    if r.table is not None:
+        refs, fams = ref_table.batch(r.table, len(idx), r.horizon), ["file"] * len(idx)
+    else:
+        refs, fams = families.generate(base, c.families, c.seed, r.horizon, r.ramp, r.limits)
     plants, kinds = plant_draws.generate(base, c.plants, r.base_plant, c.variation_pct, c.seed,
-                                         r.horizon, n_families=len(c.families))
+                                         r.horizon, n_families=r.n_families)
     stacked = plant_draws.stack(plants)
     extra = [{} for _ in idx]
     if c.demand:
@@ -246,9 +283,11 @@ def summary_markdown(r: Resolved, summary: dict, by_family: dict, by_plant: dict
         "# anfc compare",
         "",
         f"N = {c.n} cases (reference × plant draw) × {len(summary)} controllers = {len(rows)} runs; "
-        f"horizon {r.horizon:g} s, h = {r.sims['anfc'].h:g} s, {c.dtype}, seed {c.seed}, ramp-in {r.ramp:g} s.",
+        f"horizon {r.horizon:g} s, h = {r.sims['anfc'].h:g} s, {c.dtype}, seed {c.seed}"
+        + (f", ramp-in {r.ramp:g} s." if r.table is None else "."),
         f"Presets: ANFC `{c.presets[0]}`, ANC `{c.presets[1]}`, PID `{c.presets[2]}`. "
-        f"Families: {', '.join(c.families)}. Plant draws: {', '.join(c.plants)} "
+        + (f"Reference: every case runs the file `{c.reference_file}` ({ref_table.describe(r.table)}; no ramp-in). "
+         if r.table is not None else f"Families: {', '.join(c.families)}. ") + f"Plant draws: {', '.join(c.plants)} "
         f"(±{c.variation_pct:g} % for perturbed).",
         f"Violation: any sample with |e1| ≥ F1(t) = {float(F1.phi0[0]):g}·e^(−{float(F1.a[0]):g}t) + "
         f"{float(F1.phiinf[0]):g} rad (the ANFC preset's first funnel, for all controllers), or divergence. "

@@ -21,6 +21,10 @@ differences of ẋ_d on the grid (O(step²)).
 
 The rollout uses it through ``references.split``/``split_value_and_derivative`` (a two-line
 dispatch there); ``chirp_amp`` = 0 tells ``rollout.narrow`` that it has no chirp term.
+
+Batches (``anfc compare --reference-file``, ``anfc-tune --reference-file``): every case runs the
+one table, stacked along a leading batch axis (``batch``: the table cut to the horizon by ``trim``,
+then repeated), so it goes through the same ``vmap`` as a batch of analytic ``RefParams``.
 """
 from __future__ import annotations
 
@@ -145,6 +149,38 @@ def from_columns(cols: dict, where: str) -> TableRef:
     return TableRef(float(t[0]), dt, np.asarray(x, float), np.asarray(v, float), np.asarray(a, float))
 
 
+def trim(r: TableRef, horizon: float) -> TableRef:
+    """The table up to the grid point after ``horizon`` and one more: values and derivatives at
+    every t <= horizon + dt are those of the whole table (the Hermite cubic of a grid step reads
+    only its two end points), and a batch carries no more of a long file than the run reads."""
+    n = np.shape(r.x)[-1]
+    m = min(n, int(np.ceil((float(horizon) - r.t0) / r.dt)) + 3)
+    m = max(m, 2)
+    return r._replace(x=np.asarray(r.x)[..., :m], xdot=np.asarray(r.xdot)[..., :m], xddot=np.asarray(r.xddot)[..., :m])
+
+
+def batch(r: TableRef, n: int, horizon: float) -> TableRef:
+    """``n`` copies of the table (``trim``-med to ``horizon``) along a leading batch axis, for ``vmap``."""
+    from .trees import tile
+
+    return tile(trim(r, horizon), int(n))
+
+
+def digest(r: TableRef) -> str:
+    """SHA-256 of the table's grid and values: the resume fingerprints of compare and the tuner
+    notice a changed file under the same path."""
+    import hashlib
+
+    h = hashlib.sha256(np.asarray([r.t0, r.dt], float).tobytes())
+    for a in (r.x, r.xdot, r.xddot):
+        h.update(np.ascontiguousarray(np.asarray(a, float)).tobytes())
+    return h.hexdigest()
+
+
+def describe(r: TableRef) -> str:
+    return f"t = {r.t0:g} .. {r.t_end:g} s, step {r.dt:g} s, {np.shape(r.x)[-1]} points"
+
+
 def load(path: str, where: str = "run.reference.path") -> TableRef:
     from ..ident.data import read_columns
 
@@ -155,8 +191,9 @@ def load(path: str, where: str = "run.reference.path") -> TableRef:
     return from_columns(cols, f"{where} {path!r}")
 
 
-def check_covers(ref, horizon: float, where: str = "run.reference.path") -> None:
+def check_covers(ref, horizon: float, where: str = "run.reference.path", horizon_name: str = "sim.horizon",
+                 fix: str = "shorten --horizon or extend the file") -> None:
     """ValueError if a table reference ends before the horizon (a held end value is not a reference)."""
     if isinstance(ref, TableRef) and ref.t_end < horizon - 0.5 * ref.dt:
         raise ValueError(f"{where}: the reference file ends at t = {ref.t_end:g} s, before the horizon "
-                         f"sim.horizon = {horizon:g} s (shorten --horizon or extend the file)")
+                         f"{horizon_name} = {horizon:g} s ({fix})")
