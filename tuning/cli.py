@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     a("--stop-after", type=_int, default=None, help="stop after this many steps in this invocation")
     a("--horizon", type=_float, default=d.horizon, help="training horizon in s (default: %(default)s)")
     a("--data", default=d.data, help="fresh (a new minibatch every step) | fixed (the same one; default: %(default)s)")
-    a("--families", default=None, help="reference families of the cases (default: all)")
+    a("--families", default=d.families, help="reference families of the cases (default: all)")
     a("--reference-file", default=None, metavar="FILE",
       help="every training, validation and held-out case runs this reference instead of the families: CSV "
            "(.csv.gz too) or NPZ with columns t, x_d [, xd_dot [, xd_ddot]] (s, rad, rad/s, rad/s²), covering "
@@ -124,10 +124,8 @@ def _run(argv) -> int:
     distributed.initialize(args)
     from .pipeline import tune
 
-    if args.reference_file is not None and args.families is not None:
-        raise ValueError("--families does not apply with --reference-file (every case runs the file)")
     skip = ("out", "resume", "overwrite", "stop_after", "no_figures", "quiet", *DIST_KEYS)
-    kw = {k: v for k, v in vars(args).items() if k not in skip and not (k == "families" and v is None)}
+    kw = {k: v for k, v in vars(args).items() if k not in skip}
     c = TuneConfig(figures=not args.no_figures, **kw)
     quiet = args.quiet or not distributed.is_writer()
     if distributed.is_writer():

@@ -175,6 +175,8 @@ def validate(c: TuneConfig) -> Setup:
             raise ValueError(f"{what} must be at least one sample ({h} s), got {T!r}")
     if c.truncate and c.truncate < h:
         raise ValueError(f"--truncate must be >= one sample h = {h} s, got {c.truncate!r}")
+    if c.reference_file is not None and fams != families.FAMILIES:
+        raise ValueError("--families does not apply with --reference-file (every case runs the file)")
     table = None if c.reference_file is None else load_reference(c, pre, val_h)
     sp = space_mod.make_space(c.controller, c.params, space_mod.parse_bounds(c.bounds))
     surfaces = (1.0, 1.0, 1.0, 1.0) if entry.own_funnel else (1.0, 0.0, 0.0, 0.0)
