@@ -1,12 +1,16 @@
 """Target 2 of issue 16: tuning on the identified model against tuning on the true model, scored on the truth.
 
-    python benchmarks/identify_tuning.py [--identified runs/ident/identified.toml] [--steps 30] [--batch 8]
+    python benchmarks/identify_tuning.py [--identified runs/ident/identified.toml] [--truth servo.toml]
+        [--guess guess.toml] [--data recording.csv.gz | --record 30 [--excite-seed 0]] [--steps 30] [--batch 8]
         [--val-n 32] [--val-every 10] [--horizon 4] [--val-horizon 6] [--seed 0] [--n 256] [--compare-seed 77]
         [--plants nominal] [--work /tmp/identify_tuning] [--out benchmarks/results/identify_tuning.json]
 
 1. ``anfc identify`` on the shipped example (``examples/identify/recording.csv.gz`` from ``guess.toml``),
    unless ``--identified`` names its ``identified.toml``; it differs from the truth ``servo.toml`` in
-   ``[plant]`` and ``[model]`` only.
+   ``[plant]`` and ``[model]`` only. Another servo: ``--truth``, ``--guess`` and either ``--data`` or
+   ``--record SECONDS`` (``anfc excite`` from the guess played on the truth by ``anfc simulate
+   --torque-file``), e.g. ``--truth examples/identify/soft/servo.toml --guess
+   examples/identify/soft/guess.toml --record 30``.
 2. For every controller, ``anfc-tune`` twice with the same options and the same ``--seed`` (paired: the
    same training, validation and held-out case indices and noise paths; the plant draws are around each
    preset's own ``[plant]`` and the references scaled to its own ``[model]``, which is what tuning on the
@@ -40,15 +44,36 @@ EXAMPLE = os.path.join(ROOT, "examples", "identify")
 TARGET = 0.10  # the issue's: within 10 % of tuning on the true model
 
 
-def _identify(work: str, log) -> str:
+def _record(a, work: str, log) -> str:
+    """``anfc excite`` from ``--guess`` (``--record`` s, ``--excite-seed``) played on ``--truth`` by
+    ``anfc simulate --torque-file``: the recording a user with only the guess would make."""
+    from anfc_jax import cli as anfc
+
+    path = os.path.join(work, "record", "recording.csv")
+    if not os.path.exists(path):
+        t0 = time.perf_counter()
+        ex = os.path.join(work, "excite")
+        rc = anfc.main(["excite", "--preset", a.guess, "--duration", str(a.record), "--seed", str(a.excite_seed),
+                        "--out", ex])
+        if rc:
+            raise SystemExit(f"anfc excite failed ({rc})")
+        rc = anfc.main(["simulate", "--preset", a.truth, "--torque-file", os.path.join(ex, "excitation.csv"),
+                        "--dtype", "float64", "--out", os.path.dirname(path)])
+        if rc:
+            raise SystemExit(f"anfc simulate --torque-file failed ({rc})")
+        log(f"excite + simulate: {time.perf_counter() - t0:.1f} s")
+    return path
+
+
+def _identify(a, work: str, log) -> str:
     from anfc_jax import cli as anfc
 
     out = os.path.join(work, "ident")
     path = os.path.join(out, "identified.toml")
     if not os.path.exists(path):
+        data = _record(a, work, log) if a.record else a.data
         t0 = time.perf_counter()
-        rc = anfc.main(["identify", "--data", os.path.join(EXAMPLE, "recording.csv.gz"),
-                        "--preset", os.path.join(EXAMPLE, "guess.toml"), "--out", out])
+        rc = anfc.main(["identify", "--data", data, "--preset", a.guess, "--out", out])
         if rc:
             raise SystemExit(f"anfc identify failed ({rc})")
         log(f"identify: {time.perf_counter() - t0:.1f} s")
@@ -112,7 +137,14 @@ def _score(tuned: dict, truth, a, out: str, limits) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--identified", default=None, help="identified.toml (default: run anfc identify into --work)")
-    ap.add_argument("--truth", default=os.path.join(EXAMPLE, "servo.toml"))
+    ap.add_argument("--truth", default=os.path.join(EXAMPLE, "servo.toml"),
+                    help="the true servo: scored on, tuned on for the reference (default: the example's)")
+    ap.add_argument("--guess", default=os.path.join(EXAMPLE, "guess.toml"), help="anfc identify --preset")
+    ap.add_argument("--data", default=os.path.join(EXAMPLE, "recording.csv.gz"), help="anfc identify --data")
+    ap.add_argument("--record", type=float, default=None,
+                    help="s: instead of --data, record anfc excite --duration RECORD from --guess played on "
+                         "--truth by anfc simulate --torque-file (into --work/record)")
+    ap.add_argument("--excite-seed", type=int, default=0, help="anfc excite --seed with --record")
     ap.add_argument("--controllers", default="anfc,anc,pid")
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--batch", type=int, default=8)
@@ -137,7 +169,7 @@ def main(argv=None) -> int:
     log = lambda m: print(m, file=sys.stderr, flush=True)
     t_all = time.perf_counter()
     os.makedirs(a.work, exist_ok=True)
-    ident = a.identified or _identify(a.work, log)
+    ident = a.identified or _identify(a, a.work, log)
     truth = presets.load(a.truth)
     ip = presets.load(ident)
     controllers = [c.strip() for c in a.controllers.split(",") if c.strip()]
@@ -168,7 +200,9 @@ def main(argv=None) -> int:
         log(f"{ctl}: p95 max|e1| tuned on identified {pi}, on true {pt}, ratio {ratio}")
     from benchmarks.common import environment
     res = {"target": "issue 16 target 2: p95 max|e1| on the true plant, tuned on identified within 10 % of tuned on true",
-           "identified": ident, "truth": a.truth, "identified_vs_truth_rel": model_error,
+           "identified": ident, "truth": a.truth, "guess": a.guess,
+           "data": (f"anfc excite --duration {a.record} --seed {a.excite_seed} from the guess, played on the truth"
+                    if a.record else a.data) if not a.identified else None, "identified_vs_truth_rel": model_error,
            "budget": {k: getattr(a, k) for k in ("steps", "batch", "val_n", "val_every", "horizon", "val_horizon",
                                                  "holdout", "seed")},
            "compare": {"n": a.n, "seed": a.compare_seed, "plants": a.plants, "limits": list(limits),
