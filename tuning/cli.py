@@ -69,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     a("--horizon", type=_float, default=d.horizon, help="training horizon in s (default: %(default)s)")
     a("--data", default=d.data, help="fresh (a new minibatch every step) | fixed (the same one; default: %(default)s)")
     a("--families", default=d.families, help="reference families of the cases (default: all)")
+    a("--reference-file", default=None, metavar="FILE",
+      help="every training, validation and held-out case runs this reference instead of the families: CSV "
+           "(.csv.gz too) or NPZ with columns t, x_d [, xd_dot [, xd_ddot]] (s, rad, rad/s, rad/s²), covering "
+           "every horizon; the cases differ in their plant draws and noise paths (docs/identify.md)")
     a("--plants", default=d.plants, help="plant draws of the cases (default: all)")
     a("--plant-variation", type=_float, default=d.plant_variation, help="%% of the perturbed draws (default: %(default)s)")
     a("--val-n", type=_int, default=d.val_n, help="validation cases (default: %(default)s)")
