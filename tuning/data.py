@@ -90,7 +90,7 @@ def tv_reference(refs, model, h: float, n_steps: int) -> np.ndarray:
     sample grid t_k = k·h, k < n_steps. In blocks of ``families.PEAK_BLOCK`` references (the last
     padded), so one compiled program per grid length serves every batch size."""
     ts = jnp.arange(n_steps) * h
-    B, k = int(np.shape(refs.offset)[0]), families.PEAK_BLOCK
+    B, k = families.batch_size(refs), families.PEAK_BLOCK
     padded = families.pad_rows(refs, -(-B // k) * k)
     J, b = float(model.J_m + model.J_l), float(model.b_m + model.b_l)
     return np.concatenate([np.asarray(_tv_ref_block(jax.tree_util.tree_map(lambda x: x[i:i + k], padded), J, b, ts))

@@ -118,6 +118,11 @@ def _peak_block(refs, J, b, ts):
     return jnp.stack(jax.vmap(one)(refs, J, b), axis=-1)
 
 
+def batch_size(tree) -> int:
+    """The leading axis of a stacked pytree (its first leaf's)."""
+    return int(np.shape(jax.tree_util.tree_leaves(tree)[0])[0])
+
+
 def pad_rows(tree, n: int):
     """``tree`` (stacked, leading axis B <= n) with its last row repeated up to n rows."""
     return jax.tree_util.tree_map(
@@ -134,7 +139,7 @@ def peak_table(refs: RefParams, horizon: float, J=0.0, b=0.0) -> np.ndarray:
     program over the whole batch and grid.
     """
     ts = np.asarray(jnp.linspace(0.0, horizon, int(np.ceil(horizon / GRID_DT)) + 1))
-    B = int(np.shape(refs.offset)[0])
+    B = batch_size(refs)
     nb, nc = -(-B // PEAK_BLOCK), -(-ts.size // PEAK_CHUNK)
     refs = pad_rows(refs, nb * PEAK_BLOCK)
     J, b = (pad_rows(np.broadcast_to(np.asarray(x, float), (B,)), nb * PEAK_BLOCK) for x in (J, b))
