@@ -323,17 +323,17 @@ def test_adam_backs_off_to_the_best_point_with_half_the_step():
 
 @pytest.mark.slow
 def test_a_bounded_batch_is_never_counted_as_diverged_once_compiled():
-    """Regression: 1 − n_live/n, once compiled inside the vmapped value_and_grad, came out 1e-16
-    instead of 0 for the light servo's 6000-sample runs, and every bounded batch then cost the
-    cap (100). Divergence is decided on the sample counts. A batch of 2 (not the default 16): the
-    runs keep their 6000 samples, and with the old 1 − n_live/n this test fails as well (checked
-    by restoring that line)."""
+    """Regression: 1 − n_live/n, once compiled, came out 1e-16 instead of 0 for the light servo's
+    6000-sample runs, and every bounded batch then cost the cap (100). Divergence is decided on the
+    sample counts. A batch of 2 and the forward loss (the program Adam's gradient differentiates):
+    with the old 1 − n_live/n restored it gives diverged = 3.3e-15 and L = 100.0 (checked; the
+    gradient program fails the same way, and costs a minute more here)."""
     c = config.TuneConfig(preset="light", controller="anfc", init="model", batch=2, val_n=1, val_horizon=0.5)
     s = config.validate(c)
     eng = Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
     name, p, gf = eng.candidates()[0]
     obj = eng.objective(p, gf, validation=False)
     u = jnp.asarray(s.space.encode(p))
-    (L, parts), _ = obj.value_and_grad(u, eng.train_batch(0))
+    L, parts = obj.value(u, eng.train_batch(0))
     assert float(parts["diverged_runs"]) == 0 and float(parts["diverged"]) == 0.0
     assert float(L) < 1.0  # the tracking part of a working start, not the cap
