@@ -82,7 +82,7 @@ def test_peak_table_blocks_and_chunks_equal_one_program_and_do_not_depend_on_the
     J, b = np.linspace(0.1, 0.3, 19), np.linspace(0.0, 0.05, 19)
     t = families.peak_table(refs, h, J, b)
     ts = jnp.linspace(0.0, h, int(np.ceil(h / families.GRID_DT)) + 1)
-    v, a = jax.vmap(lambda r: families._derivatives(r, ts))(refs)
+    v, a = jax.vmap(lambda r: families.derivatives(r, ts))(refs)
     want = np.stack([np.max(np.abs(v), 1), np.max(np.abs(a), 1), np.max(np.abs(J[:, None] * a + b[:, None] * v), 1)], 1)
     np.testing.assert_allclose(t, want, rtol=1e-14)
     assert np.argmax(np.abs(np.asarray(a[0]))) > 2 * families.PEAK_CHUNK or \

@@ -202,21 +202,15 @@ def validate(c: TuneConfig) -> Setup:
 def load_reference(c: TuneConfig, pre, val_h: float):
     """The --reference-file table, checked: it covers the training, validation and held-out horizons,
     and (a controller with its own funnels) starts inside the preset's funnels with the plant at rest."""
-    from anfc_jax.sim import ref_table
-    from anfc_jax.sim.rollout import check_initial_errors
+    from anfc_jax.experiments.setup import load_for_runs
 
-    where = f"--reference-file {c.reference_file!r}"
-    table = ref_table.load(c.reference_file, "--reference-file")
     hold_h = float(pre.sim.horizon if c.holdout_horizon is None else c.holdout_horizon)
-    for name, T in (("--horizon", float(c.horizon)), ("--val-horizon", val_h), ("--holdout-horizon", hold_h)):
-        default = "" if name == "--horizon" else " (default: the preset's sim.horizon)"
-        ref_table.check_covers(table, T, where, name + default, f"shorten {name} or extend the file")
-    if controllers.get(c.controller).own_funnel:
-        try:
-            check_initial_errors(pre.params(c.controller), table, pre.sim, where=c.controller)
-        except ValueError as exc:
-            raise ValueError(f"{where}: x_d(0) = {float(table.x[0]):g} rad with the plant at rest: {exc}") from None
-    return table
+    default = " (default: the preset's sim.horizon)"
+    own = controllers.get(c.controller).own_funnel
+    return load_for_runs(c.reference_file, "--reference-file",
+                         [("--horizon", c.horizon), ("--val-horizon" + default, val_h),
+                          ("--holdout-horizon" + default, hold_h)],
+                         pre.params(c.controller) if own else None, pre.sim, who=c.controller)
 
 
 def fingerprint(s: Setup) -> dict:

@@ -40,6 +40,7 @@ from anfc_jax.experiments import families, plant_draws
 from anfc_jax.experiments.engine import run_sensors
 from anfc_jax.sim import ref_table, references
 from anfc_jax.sim.rollout import narrow
+from anfc_jax.sim.trees import batch_size, pad_rows
 
 VAL_SEED_OFFSET = 500_009
 HOLDOUT_SEED_OFFSET = 100_003
@@ -74,10 +75,8 @@ def limits_of(preset):
 
 
 def _tv_ref_one(ref, J, b, ts):
-    d1 = lambda t: jax.jvp(lambda tt: references.value(ref, tt), (t,), (jnp.ones_like(t),))[1]
-    d2 = lambda t: jax.jvp(d1, (t,), (jnp.ones_like(t),))[1]
-    u = J * jax.vmap(d2)(ts) + b * jax.vmap(d1)(ts)
-    return jnp.sum(jnp.abs(jnp.diff(u)))
+    v, a = families.derivatives(ref, ts)
+    return jnp.sum(jnp.abs(jnp.diff(J * a + b * v)))
 
 
 @jax.jit
@@ -90,8 +89,8 @@ def tv_reference(refs, model, h: float, n_steps: int) -> np.ndarray:
     sample grid t_k = k·h, k < n_steps. In blocks of ``families.PEAK_BLOCK`` references (the last
     padded), so one compiled program per grid length serves every batch size."""
     ts = jnp.arange(n_steps) * h
-    B, k = families.batch_size(refs), families.PEAK_BLOCK
-    padded = families.pad_rows(refs, -(-B // k) * k)
+    B, k = batch_size(refs), families.PEAK_BLOCK
+    padded = pad_rows(refs, -(-B // k) * k)
     J, b = float(model.J_m + model.J_l), float(model.b_m + model.b_l)
     return np.concatenate([np.asarray(_tv_ref_block(jax.tree_util.tree_map(lambda x: x[i:i + k], padded), J, b, ts))
                            for i in range(0, B, k)])[:B]

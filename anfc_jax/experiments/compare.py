@@ -127,18 +127,10 @@ def resolve(c: CompareConfig) -> Resolved:
 def load_reference(path: str, anfc, sim, horizon: float, demand: bool = False) -> ref_table.TableRef:
     """The --reference-file table, checked: it covers the horizon and starts inside the ANFC
     preset's funnels (x0 = 0, as every case); no torque-demand axis (it scales analytic terms)."""
-    from ..sim.rollout import check_initial_errors
-
-    where = "--reference-file"
     if demand:
-        raise ValueError(f"{where}: --demand scales the families' references; a reference file is run as it is")
-    table = ref_table.load(path, where)
-    ref_table.check_covers(table, horizon, f"{where} {path!r}", "--horizon (or the ANFC preset's sim.horizon)")
-    try:
-        check_initial_errors(anfc.params("anfc"), table, sim, where="--preset-anfc anfc")
-    except ValueError as exc:
-        raise ValueError(f"{where} {path!r}: x_d(0) = {float(table.x[0]):g} rad with the plant at rest: {exc}") from None
-    return table
+        raise ValueError("--reference-file: --demand scales the families' references; a reference file is run as it is")
+    return setup.load_for_runs(path, "--reference-file", [("--horizon (or the ANFC preset's sim.horizon)", horizon)],
+                                   anfc.params("anfc"), sim, who="--preset-anfc anfc")
 
 
 def check_demands(demands) -> tuple:

@@ -29,7 +29,7 @@ import numpy as np
 from ..sim.params import FunnelParams, SimConfig
 from ..sim import sensor as sensor_mod
 from ..sim.rollout import narrow, rollout
-from ..sim.trees import stack, tile  # noqa: F401 (re-exported by batch)
+from ..sim.trees import pad_rows, stack, tile  # noqa: F401 (stack, tile: re-exported by batch)
 
 DEFAULT_MAX_CHUNK = 512
 LANES = 8  # shard widths are multiples of this (SIMD width of float64 on AVX-512)
@@ -117,16 +117,6 @@ def place(tree, sharding):
     return jax.tree_util.tree_map(put, tree)
 
 
-def _pad_rows(tree, size: int):
-    """Pad the leading axis to ``size`` by repeating the last entry."""
-    def pad(x):
-        x = np.asarray(x)
-        if x.shape[0] == size:
-            return x
-        return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)])
-    return jax.tree_util.tree_map(pad, tree)
-
-
 def evaluate(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelParams,
              pad_to: Optional[int] = None, n_dev: Optional[int] = None, sensor=None,
              shard: Optional[int] = None) -> dict:
@@ -156,7 +146,7 @@ def evaluate(controller: str, cfg: SimConfig, params, plant, ref, spec: FunnelPa
     if not cfg.sensor.ideal and sensor is None:
         raise ValueError("evaluate: the sim's sensor is not ideal; pass the stacked SensorParams")
     batched = (params, plant, ref) if cfg.sensor.ideal else (params, plant, ref, sensor)
-    host = _as_host(_pad_rows(batched, n_shards * shard))
+    host = _as_host(pad_rows(batched, n_shards * shard))
     shared = _as_host((spec, np.zeros(4)))
     devices = jax.devices()[:n_dev]
     mine = [(d, range(j * per_dev, (j + 1) * per_dev)) for j, d in enumerate(devices)

@@ -35,6 +35,7 @@ import numpy as np
 from ..sim import references
 from ..sim.params import ModelParams, PlantParams
 from ..sim.references import RefParams
+from ..sim.trees import batch_size, pad_rows
 from .names import check_names
 
 FAMILIES = ("sine", "multisine", "p2p", "chirp", "bandlimited")
@@ -102,7 +103,7 @@ PEAK_BLOCK = 16  # references per call of the peak programs
 PEAK_CHUNK = 2048  # grid points per call: one compiled shape for every batch size and horizon
 
 
-def _derivatives(ref: RefParams, ts):
+def derivatives(ref: RefParams, ts):
     """(ẋ_d, ẍ_d) of one reference on the points ts, by nested forward-mode AD."""
     d1 = lambda t: jax.jvp(lambda tt: references.value(ref, tt), (t,), (jnp.ones_like(t),))[1]
     d2 = lambda t: jax.jvp(d1, (t,), (jnp.ones_like(t),))[1]
@@ -113,20 +114,9 @@ def _derivatives(ref: RefParams, ts):
 def _peak_block(refs, J, b, ts):
     """(PEAK_BLOCK, 3): max over ts of |ẋ_d|, |ẍ_d| and |J·ẍ_d + b·ẋ_d| of each reference."""
     def one(ref, J, b):
-        v, a = _derivatives(ref, ts)
+        v, a = derivatives(ref, ts)
         return jnp.max(jnp.abs(v)), jnp.max(jnp.abs(a)), jnp.max(jnp.abs(J * a + b * v))
     return jnp.stack(jax.vmap(one)(refs, J, b), axis=-1)
-
-
-def batch_size(tree) -> int:
-    """The leading axis of a stacked pytree (its first leaf's)."""
-    return int(np.shape(jax.tree_util.tree_leaves(tree)[0])[0])
-
-
-def pad_rows(tree, n: int):
-    """``tree`` (stacked, leading axis B <= n) with its last row repeated up to n rows."""
-    return jax.tree_util.tree_map(
-        lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[-1:], n - np.shape(x)[0], 0)]), tree)
 
 
 def peak_table(refs: RefParams, horizon: float, J=0.0, b=0.0) -> np.ndarray:

@@ -1,9 +1,11 @@
 """What the batch jobs of ``compare`` and ``sweep`` set up alike: every controller's preset,
-the one ``[sim]`` they share and the one sensor they all see (the ANFC preset's)."""
+the one ``[sim]`` they share and the one sensor they all see (the ANFC preset's); and the checked
+reference file of ``compare``/``anfc-tune --reference-file``."""
 from __future__ import annotations
 
 from ..config import presets, schema
-from ..sim import controllers
+from ..sim import controllers, ref_table
+from ..sim.rollout import check_initial_errors
 
 CONTROLLERS = controllers.names()
 
@@ -31,3 +33,19 @@ def load_presets(sources, label: str, horizon, transient, where: str):
 def shared_sensor(anfc: presets.Preset):
     """The ANFC preset's sensor numbers, used by every controller (None when ideal)."""
     return None if anfc.sim.sensor.ideal else anfc.sensor_params()
+
+
+def load_for_runs(path: str, where: str, horizons, params=None, sim=None, who: str = "anfc") -> ref_table.TableRef:
+    """A reference file for batches of runs (``anfc compare``/``anfc-tune --reference-file``): loaded,
+    covering every ``(name, horizon)`` of ``horizons``, and, given a funnel law's ``params`` and
+    ``sim``, with x_d(0) inside its funnels for the plant at rest; ValueError naming ``where``."""
+    table = ref_table.load(path, where)
+    for name, T in horizons:
+        ref_table.check_covers(table, float(T), f"{where} {path!r}", name, f"shorten {name.split()[0]} or extend the file")
+    if params is not None:
+        try:
+            check_initial_errors(params, table, sim, where=who)
+        except ValueError as exc:
+            raise ValueError(f"{where} {path!r}: x_d(0) = {float(table.x[0]):g} rad with the plant at rest: "
+                             f"{exc}") from None
+    return table

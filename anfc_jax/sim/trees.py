@@ -18,6 +18,21 @@ def stack(trees: Sequence, keep_integers: bool = False):
     return jax.tree_util.tree_map(leaf, *trees)
 
 
+def batch_size(tree) -> int:
+    """The leading (batch) axis of a stacked pytree: its first leaf's."""
+    return int(np.shape(jax.tree_util.tree_leaves(tree)[0])[0])
+
+
+def pad_rows(tree, size: int):
+    """A stacked pytree padded along its leading axis to ``size`` rows by repeating the last row."""
+    def pad(x):
+        x = np.asarray(x)
+        if x.shape[0] == size:
+            return x
+        return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)])
+    return jax.tree_util.tree_map(pad, tree)
+
+
 def tile(tree, n: int):
     """A pytree repeated along a new leading axis of size n (float host arrays)."""
     return jax.tree_util.tree_map(
