@@ -103,11 +103,16 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env)
         argv = [cmd, "--out", "x"] + (["--config", "c.toml"] if cmd == "sweep" else [])
         r = subprocess.run([sys.executable, "-c", code, *argv], env=env, capture_output=True, text=True, timeout=120)
         assert r.stdout.split() == ["auto", "1", "1"], (cmd, r.stdout, r.stderr[-1000:])
-    # two devices: the programs of test_two_process_compare_equals_one_process's two-device run (one per
-    # device; the session's compilation cache has them), not three more per controller
-    r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", str(tmp_path / "two"),
-                        "--cpu-devices", "2"], env=dict(env, XLA_FLAGS=""), capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0 and "2 × cpu device(s)" in r.stderr, r.stderr[-1000:]
+    # a count other than the default (auto: one device per core), so that an ignored option fails; 1 or 2:
+    # the programs of test_two_process_compare_equals_one_process's runs (the session's compilation
+    # cache has them), not three more per controller
+    from anfc_jax import distributed as d
+
+    n = 1 if d.cpu_device_count("auto") != 1 else 2
+    r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", str(tmp_path / "n"),
+                        "--cpu-devices", str(n)], env=dict(env, XLA_FLAGS=""), capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0 and f"{n} × cpu device(s)" in r.stderr, r.stderr[-1000:]
 
 
 # The data-parallel tuning step on PID's job: the batch sharding and the collectives are the same for
