@@ -15,7 +15,9 @@
 """
 import os
 
-import jax
+os.environ.setdefault("ANFC_FAST_COMPILE", "1")  # XLA:CPU's faster-compiling emitters (anfc_jax/__init__.py)
+import anfc_jax  # noqa: F401,E402 - first: it sets XLA_FLAGS before a backend starts
+import jax  # noqa: E402
 import pytest
 
 jax.config.update("jax_enable_x64", True)

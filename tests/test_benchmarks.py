@@ -105,8 +105,13 @@ def test_current_step_equals_the_step_before_the_performance_work():
     # up to 5 ulp of the carry inside the C³ ramp-in, where the CTD values are ~1e-8; the runs below use it)
     res = equivalence.compare(horizon=0.03, controllers=("anfc",), generic_m=True)
     assert set(res["one_sample"]) == {"anfc case1", "anfc case2", "anfc 8 sines"}
+    # bit for bit on the paper cases; on the vmapped batch of 8 sines within 4 ulp of each leaf's
+    # largest element: with XLA:CPU's older loop emitters (the compile flag of anfc_jax/__init__.py)
+    # the two steps, different code for the same arithmetic in one program, are fused differently
+    # (measured: 4.7e-16 = 2.1 ulp in one ESN weight at sample 7; bitwise with the MLIR emitters)
     for name, v in res["one_sample"].items():
-        assert v["carry"] == 0.0 and v["outputs"] == 0.0, (name, v)
+        bound = 0.0 if name != "anfc 8 sines" else 4 * np.finfo(float).eps
+        assert v["carry"] <= bound and v["outputs"] <= bound, (name, v)
     for r in res["runs"]:
         assert r["current_vs_original"] <= 1e-13 and r["metrics"] <= 1e-13, r
 

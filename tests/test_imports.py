@@ -123,3 +123,44 @@ def test_import_graph_of_anfc_jax_has_no_cycle():
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
     for a, b in ALLOWED_BACK_EDGES:  # an allowed edge is an import inside a function, never at the top
         assert edges[a][b] is True, (a, b)
+
+
+def test_fast_compile_flag_is_opt_in_set_once_and_only_where_it_was_measured(monkeypatch):
+    """With ANFC_FAST_COMPILE=1, ``import anfc_jax`` adds XLA:CPU's older fusion emitters to
+    XLA_FLAGS for the jaxlib versions it was measured on, keeps what XLA_FLAGS already holds, never
+    adds it twice and leaves a user's own choice of the emitters alone; without it (the default) or
+    on another jaxlib it does nothing."""
+    import importlib.metadata
+
+    import anfc_jax
+
+    flag = anfc_jax._FAST_COMPILE_FLAG
+    version = tuple(int(v) for v in importlib.metadata.version("jaxlib").split(".")[:2])  # before patching
+    cases = [  # (XLA_FLAGS before, ANFC_FAST_COMPILE, jaxlib version, XLA_FLAGS after)
+        ("", "1", "0.10.2", flag),
+        ("--xla_force_host_platform_device_count=2", "1", "0.10.0",
+         "--xla_force_host_platform_device_count=2 " + flag),
+        (flag, "1", "0.10.2", flag),
+        ("--xla_cpu_use_fusion_emitters=true", "1", "0.10.2", "--xla_cpu_use_fusion_emitters=true"),
+        ("", "0", "0.10.2", ""),
+        ("", None, "0.10.2", ""),
+        ("", "1", "0.9.2", ""),
+        ("", "1", "0.11.0", ""),
+    ]
+    for before, switch, jaxlib, after in cases:
+        monkeypatch.setenv("XLA_FLAGS", before)
+        if switch is None:
+            monkeypatch.delenv("ANFC_FAST_COMPILE", raising=False)
+        else:
+            monkeypatch.setenv("ANFC_FAST_COMPILE", switch)
+        monkeypatch.setattr(importlib.metadata, "version", lambda name, v=jaxlib: v)
+        anfc_jax._set_compile_flags()
+        assert os.environ["XLA_FLAGS"] == after, (before, switch, jaxlib)
+    # and in fresh interpreters, where it acts before the backend starts (this jaxlib: 0.10.x)
+    code = "import anfc_jax, os; print(os.environ.get('XLA_FLAGS', ''))"
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ANFC_FAST_COMPILE")}
+    for switch, want in (("1", flag if (0, 10) <= version < (0, 11) else ""), (None, "")):
+        e = env if switch is None else dict(env, ANFC_FAST_COMPILE=switch)
+        out = subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.strip() == want

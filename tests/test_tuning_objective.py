@@ -223,7 +223,12 @@ def test_gradient_matches_central_finite_differences():
     for i in range(u.size):
         d = jnp.zeros_like(u).at[i].set(eps)
         fd.append((float(obj.value(u + d, cases)[0]) - float(obj.value(u - d, cases)[0])) / (2 * eps))
-    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5)
+    # a parameter the loss does not depend on has g = 0 exactly, and its difference quotient is the
+    # rounding of the two loss values over 2·eps (measured 5.6e-10: 1.1e-16 in L = 0.24): the
+    # absolute bound is that noise floor, 16 ulp of L over 2·eps (3.6e-8); every other entry is
+    # >= 0.04 here, so rtol decides them
+    noise = 16 * np.finfo(float).eps * max(abs(float(L)), 1.0) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5, atol=noise)
 
 
 @pytest.mark.slow
