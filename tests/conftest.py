@@ -20,6 +20,16 @@ import anfc_jax  # noqa: F401,E402 - first: it sets XLA_FLAGS before a backend s
 import jax  # noqa: E402
 import pytest
 
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+# Fuzz tests draw the same examples on every run (the "ci" profile, the default): a failure is
+# reproducible, and the suite's time does not depend on how many drawn presets happen to be valid
+# (a valid one compiles a new loop: test_mutated_preset_value took 12-38 s with random draws);
+# `--hypothesis-profile=explore` draws new examples each run.
+_hypothesis_settings.register_profile("ci", derandomize=True, database=None)
+_hypothesis_settings.register_profile("explore", derandomize=False)
+_hypothesis_settings.load_profile("ci")
+
 jax.config.update("jax_enable_x64", True)
 jax.devices()  # start the backend with one CPU device: a CLI called in-process (compare and sweep
 # default to --cpu-devices auto) then keeps it instead of splitting the test process's host
