@@ -24,10 +24,11 @@ class _Law(NamedTuple):
     u: Any
     e: Any  # (4,)
     alphas: Any  # (4,) CTD inputs (x_d, α1, α2, α3; with the exact feed-forward v1 instead of α1)
-    g2: Any  # adaptation drive of Ŵ1: ξ2(1+|z2|)z2 at the compensated error (ANC: ē2), gated (§4d)
+    g2: Any  # adaptation drive of Ŵ1: ξ2(1+|z2|)z2 at the compensated error (ANC: ē2), gated (§4d, §4f)
     g4: Any
     beta: Any  # (4,)
     c: Any  # (4,) 1/s, small-signal gain of each surface (decay rate of χ_i)
+    gate: Any  # (2,) the §4d gate of the drives of Ŵ1 and Ŵ2 (1 inside (1 − ε)·F_i; its leak is 1 − gate, §4f)
 
 
 def ff_mode(p: DSCParams, cfg: SimConfig) -> str:
@@ -37,13 +38,15 @@ def ff_mode(p: DSCParams, cfg: SimConfig) -> str:
 
 def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig, funnel_on: bool) -> _Law:
     """The resolved DSC law of SPEC §4 for one sample; the adaptation drives use ē_i = e_i − χ_i (§4b),
-    and, with ``adapt_gate``, only inside (1 − ε)·F_i (§4d)."""
+    and, with ``adapt_gate``, only inside (1 − ε)·F_i (§4d); with ``brake_gate`` none while the braking
+    curve sets v1, which then also releases the widening β1 (§4f)."""
     x1, x2, x3, x4 = meas.x[0], meas.x[1], meas.x[2], meas.x[3]
     mdl = p.model
     fe = funnel.boundary(meas.t, p.phi0, p.phiinf, p.a)  # ANC: only the gate's region (ANFC's funnels)
     if funnel_on:
         decay = jnp.exp(-cfg.h / p.rec_tau)
-    betas, gains = [], []
+    betas, gains, gates = [], [], []
+    braking_on = []  # ANFC: [bool] whether the braking curve sets v1 this sample (§4f)
 
     def gate(i, ebar):
         """1 inside |ē_i| <= (1 − ε)·F_i (nominal F_i), falling linearly to 0 at |ē_i| = F_i (§4d);
@@ -70,7 +73,8 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         if not funnel_on:
             betas.append(jnp.zeros_like(e))
             gains.append(p.k[i] + jnp.zeros_like(e))
-            return -p.k[i] * e, ebar * gate(i, ebar)
+            gates.append(gate(i, ebar))
+            return -p.k[i] * e, ebar * gates[-1]
         F, Fdot = fe.F[i], fe.Fdot[i]
         b = funnel.widen(beta[i], e, F, p.rec_eps, decay) if cfg.recovery else jnp.zeros_like(e)
         betas.append(b)
@@ -83,8 +87,17 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         v = (z * Fdot + w) / one_z
         if i == 0:  # beyond the funnel the braking curve is the floor of the bounded funnel law (§4f)
             V = braking(e, ((p.k[0] / F if paper else p.k[0]) - Fdot) / F)  # at the nominal small-signal gain
-            v = jnp.where((jnp.abs(e) > (1.0 - p.rec_eps) * F) & (V > jnp.abs(v)), -jnp.sign(e) * V, v)
-        return v, xib * (1.0 + jnp.abs(zb)) * zb * gate(i, ebar)
+            on = (jnp.abs(e) > (1.0 - p.rec_eps) * F) & (V > jnp.abs(v))
+            braking_on.append(on)
+            v = jnp.where(on, -jnp.sign(e) * V, v)
+            # brake_gate: while the curve sets v1 the widening is released, so that the funnel law it hands
+            # back to at (1 − ε)·F1 is the nominal one, (1 − ε)(k1 − Ḟ1) there, not the widened one (§4f)
+            betas[-1] = b * (1.0 - p.brake_gate * on)
+        g = gate(i, ebar)
+        gates.append(g)
+        if braking_on:  # while the braking curve acts, e2..e4 are its own transient, not the unknown terms (§4f)
+            g = g * (1.0 - p.brake_gate * braking_on[0])
+        return v, xib * (1.0 + jnp.abs(zb)) * zb * g
 
     # reference feed-forward (§4e): "ctd" takes ẋ_d from the first CTD and α̇1 (ẍ_d included) from
     # the second; "exact" takes ẋ_d and ẍ_d from the reference, the second CTD differentiates v1 only
@@ -121,7 +134,7 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
     if cfg.model_damping:
         u = u + mdl.c_s * (x4 - x2)
     return _Law(u, jnp.stack([e1, e2, e3, e4]), jnp.stack([meas.xd, in2, a2, a3]), g2, g4,
-                jnp.stack(betas), jnp.stack(gains))
+                jnp.stack(betas), jnp.stack(gains), jnp.stack([gates[1], gates[3]]))
 
 
 def _chi_step(p: DSCParams, chi, c, du, h):
@@ -166,6 +179,9 @@ def _dsc_step(funnel_on: bool):
         dW = jnp.stack([p.gamma[0] * (law.g2 * Phi - p.sigma[0] * s.W[0]),
                         p.gamma[1] * (law.g4 * Phi - p.sigma[1] * s.W[1])])
         new_W = s.W + cfg.h * dW
+        if funnel_on:  # adapt_leak: where the §4d gate closes, Ŵ_j also relaxes to 0 with time constant τ (§4f);
+            # a factor, exactly 1.0 where the gate is open or the leak off (bitwise neutral)
+            new_W = new_W * (1.0 - (cfg.h * p.adapt_leak / p.rec_tau) * (1.0 - law.gate))[:, None]
         wnorm = jnp.sqrt(jnp.sum(jnp.square(s.W), axis=-1))
         du = jnp.clip(law.u, -meas.u_max, meas.u_max) - law.u
         new_chi = _chi_step(p, s.chi, law.c, du, cfg.h)
