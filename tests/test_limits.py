@@ -20,8 +20,9 @@ def default():
 
 
 def _with(p, **kw):
-    """``p`` with the same DSC-table values in ANFC and ANC (brake is ANFC's: a funnel field)."""
-    anc = {k: v for k, v in kw.items() if k != "brake"}
+    """``p`` with the same DSC-table values in ANFC and ANC (brake, brake_gate, adapt_leak are ANFC's: funnel
+    fields)."""
+    anc = {k: v for k, v in kw.items() if k not in ("brake", "brake_gate", "adapt_leak")}
     return p.replace(anfc=dataclasses.replace(p.anfc, **kw), anc=dataclasses.replace(p.anc, **anc))
 
 
@@ -168,14 +169,35 @@ def test_braking_curve_shortens_the_recovery_after_a_burst(default):
 
 
 @pytest.mark.slow
+def test_brake_gate_and_leak_keep_the_load_on_a_realistic_oscillating_reference():
+    """The realistic-sensor tail of `anfc compare --demand 1.5` (derivation §4f): case 120 of the families
+    (a 13.9 rad sine at 0.33 Hz, nominal plant, 1.5× u_max). Without the two switches, at t ≈ 14.6 s the
+    speed surface passes ≈ 0.93·F2 while the braking curve acts, the barrier drive kicks Ŵ1ᵀΦ to ≈ −375 rad/s²
+    in ten samples, more than the bounded v2 (≤ (1 − ε)·k2 = 54 rad/s² in `realistic`) can oppose, and the
+    load runs 66 rad ahead with the gate shut; with them it stays within ≈ 1.9 rad (ANC 1.81, PID 1.73)."""
+    p = presets.get("realistic")
+    cfg = p.sim.replace(horizon=16.0, div_error=np.inf, record=False)
+    ref = references.make_ref([13.919271256261013], [1.0 / 0.333428958057318], [1.838440903588519], ramp=1.0)
+    e1 = {}
+    for on in (0.0, 1.0):
+        law = dataclasses.replace(p.anfc, brake_gate=on, adapt_leak=on)
+        r = rollout("anfc", p.replace(anfc=law).params("anfc"), p.plant, ref, p.spec, cfg, sensor=p.sensor_params())
+        assert not bool(r.diverged)
+        e1[on] = float(r.metrics["max_abs_e1"])
+    assert p.anfc.brake_gate == 1.0 and p.anfc.adapt_leak == 1.0  # on in `default`, so in `realistic`
+    assert e1[0.0] > 20.0 and e1[1.0] < 2.5
+
+
+@pytest.mark.slow
 def test_gate_and_braking_leave_a_nominal_run_bitwise_unchanged(default):
-    """Inside (1 − ε)·F_i the gate is exactly 1 and the braking curve is not used: the paper case runs are
-    the same bits with and without them."""
+    """Inside (1 − ε)·F_i the gate is exactly 1 (so the leak factor too) and the braking curve is not used
+    (nor its gate): the paper case runs are the same bits with and without all four."""
     cfg = default.sim.replace(horizon=3.0)
     ref = references.paper_case("case1", default.ramp)
     for ctl in ("anfc", "anc"):
         a = rollout(ctl, default.params(ctl), default.plant, ref, default.spec, cfg)
-        b = rollout(ctl, _with(default, adapt_gate=0.0, brake=0.0).params(ctl), default.plant, ref, default.spec, cfg)
+        b = rollout(ctl, _with(default, adapt_gate=0.0, brake=0.0, brake_gate=0.0, adapt_leak=0.0).params(ctl),
+                    default.plant, ref, default.spec, cfg)
         for x, y in zip(jax.tree_util.tree_leaves(a.record), jax.tree_util.tree_leaves(b.record)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
