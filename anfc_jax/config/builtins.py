@@ -75,7 +75,7 @@ def _default() -> Preset:
     phi0 = (0.12, 0.0, 0.0, 0.0)
     # at the limits (docs/derivation.md §4d–4f, issue 19): the exact reference feed-forward, adaptation only
     # inside (1 − ε)·F_i, and beyond F1 the braking curve at half the torque the reference leaves; since the
-    # realistic-sensor tail (§4f) no adaptation and no widening β1 while the curve acts, and the weights forget
+    # realistic-sensor tail (§4f) no adaptation while the curve acts, and the weights forget
     # with τ = rec_tau where the adaptation gate is closed
     anfc = DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM, phi0=phi0,
                    phiinf=_PHI_INF, ref_ff="exact", adapt_gate=1.0, brake=0.5,

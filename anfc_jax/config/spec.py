@@ -46,7 +46,7 @@ class DSCSpec:
     aw: float = 1.0  # saturation compensation (docs/derivation.md §4b): 1 = on, 0 = off (the print)
     adapt_gate: float = 0.0  # adaptation only inside (1 − ε)·F_i (derivation §4d): 1 = on, 0 = off (the print)
     brake: float = 0.0  # share of u_max/(J_m + J_l) of the braking curve beyond the funnel (§4f); 0 = off (the print)
-    brake_gate: float = 0.0  # no adaptation and no widening β1 while the braking curve sets v1 (derivation §4f): 1 = on
+    brake_gate: float = 0.0  # no adaptation while the braking curve sets v1 (derivation §4f): 1 = on, 0 = off
     adapt_leak: float = 0.0  # Ŵ_j relaxes with 1/rec_tau where the adaptation gate closes (derivation §4f): 1 = on
     ref_ff: str = "ctd"  # reference feed-forward (docs/derivation.md §4e): "ctd" (the print) or "exact"
 

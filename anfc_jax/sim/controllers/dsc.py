@@ -39,7 +39,7 @@ def ff_mode(p: DSCParams, cfg: SimConfig) -> str:
 def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig, funnel_on: bool) -> _Law:
     """The resolved DSC law of SPEC §4 for one sample; the adaptation drives use ē_i = e_i − χ_i (§4b),
     and, with ``adapt_gate``, only inside (1 − ε)·F_i (§4d); with ``brake_gate`` none while the braking
-    curve sets v1, which then also releases the widening β1 (§4f)."""
+    curve sets v1 (§4f)."""
     x1, x2, x3, x4 = meas.x[0], meas.x[1], meas.x[2], meas.x[3]
     mdl = p.model
     fe = funnel.boundary(meas.t, p.phi0, p.phiinf, p.a)  # ANC: only the gate's region (ANFC's funnels)
@@ -90,9 +90,6 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
             on = (jnp.abs(e) > (1.0 - p.rec_eps) * F) & (V > jnp.abs(v))
             braking_on.append(on)
             v = jnp.where(on, -jnp.sign(e) * V, v)
-            # brake_gate: while the curve sets v1 the widening is released, so that the funnel law it hands
-            # back to at (1 − ε)·F1 is the nominal one, (1 − ε)(k1 − Ḟ1) there, not the widened one (§4f)
-            betas[-1] = b * (1.0 - p.brake_gate * on)
         g = gate(i, ebar)
         gates.append(g)
         if braking_on:  # while the braking curve acts, e2..e4 are its own transient, not the unknown terms (§4f)
