@@ -121,7 +121,10 @@ def test_noise_is_a_seeded_sample_path(default):
         np.testing.assert_allclose(xb[:, [0, 2]], xo[:, [0, 2]], rtol=1e-11, atol=1e-13)
         # speeds are angle differences over h = 1 ms: their rounding noise is 1/h times larger
         np.testing.assert_allclose(xb[:, [1, 3]], xo[:, [1, 3]], rtol=1e-11, atol=1e-13 / default.sim.h)
-        np.testing.assert_allclose(np.asarray(br.record.u[i]), np.asarray(one.record.u), rtol=1e-10, atol=1e-11)
+        # the torque of this noise-driven loop sits at ±u_max on 64-69 % of the samples; between them
+        # the batched and the single program's rounding reaches 5e-11 N·m (measured: seed 2, with the
+        # issue-19 switches on or off, either XLA emitter), while a seed mix-up moves u by O(1 N·m)
+        np.testing.assert_allclose(np.asarray(br.record.u[i]), np.asarray(one.record.u), rtol=1e-10, atol=1e-9)
 
 
 def test_run_seeds_depend_only_on_seed_and_global_index():
