@@ -10,7 +10,8 @@ __version__ = "0.1.0"
 # fusion emitters. Measured on the 2-core CPU, jaxlib 0.10.2, float64: an ANFC rollout compiles in
 # 0.60 s instead of 1.35 s, a PID rollout in 0.48 s instead of 1.27 s, a tuning gradient in 9.8 s
 # instead of 11.0 s, at the same run time for one run (42 vs 43 ms for 3 s); but a vectorised batch
-# runs 1.3-1.4x slower (ANFC, B = 4096: 2.3 s vs 1.6 s for 1 s, float64), so it is not the default.
+# runs 1.3-1.5x slower (ANFC, B = 4096, 1 s: float64 2.18 vs 1.64 s, float32 1.46 vs 0.99 s), so it
+# is not the default.
 # Results move by an ulp against the default emitters (fusion differs); every process that sees
 # the variable (CLIs, workers, subprocesses) sets the same flag, so bitwise claims hold among them.
 # Applied only if XLA_FLAGS does not choose the emitters already, only for the jaxlib versions it
