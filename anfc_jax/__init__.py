@@ -9,7 +9,7 @@ __version__ = "0.1.0"
 # ANFC_FAST_COMPILE=1 (opt-in; the test suite sets it): XLA:CPU compiles with its older (non-MLIR)
 # fusion emitters. Measured on the 2-core CPU, jaxlib 0.10.2, float64: an ANFC rollout compiles in
 # 0.60 s instead of 1.35 s, a PID rollout in 0.48 s instead of 1.27 s, a tuning gradient in 9.8 s
-# instead of 11.0 s, at the same run time for one run (42 vs 43 ms for 3 s); but a vectorised batch
+# instead of 11.0 s (beside other work), at the same run time for one run (42 vs 43 ms for 3 s); but a vectorised batch
 # runs 1.3-1.5x slower (ANFC, B = 4096, 1 s: float64 2.18 vs 1.64 s, float32 1.46 vs 0.99 s), so it
 # is not the default.
 # Results move by an ulp against the default emitters (fusion differs); every process that sees
