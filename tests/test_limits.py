@@ -188,6 +188,51 @@ def test_brake_gate_and_leak_keep_the_load_on_a_realistic_oscillating_reference(
     assert e1[0.0] > 20.0 and e1[1.0] < 2.5
 
 
+def test_adapt_leak_acts_in_anc_where_its_gate_closes(default):
+    """One ANC step by hand (derivation §4f): ANC takes ANFC's ``adapt_leak`` and ``rec_tau`` (funnel fields),
+    so where its own §4d gate g_j closes, Ŵ_j ← (leak-free update)·(1 − (h/τ)·(1 − g_j)). The state puts
+    ē2 = e2 − χ2 at 0.95·F2 (Ŵ1's gate half closed, g = 0.5) or at 1.5·F2 (closed, g = 0) and leaves ē4 well
+    inside F4 (Ŵ2's gate open): Ŵ1 is the leak-free update times the hand-computed factor, Ŵ2 exactly the
+    leak-free update, and with adapt_leak = 0 both are the leak-free update."""
+    from anfc_jax.sim.controllers import Measurement
+    from anfc_jax.sim.controllers.dsc import ANC, DSCState
+
+    P = default.params("anc")
+    cfg = default.sim
+    h, tau, eps = cfg.h, float(P.rec_tau), float(P.rec_eps)
+    F2, F4 = float(P.phiinf[1]), float(P.phiinf[3])
+    assert float(P.adapt_leak) == 1.0 and float(P.adapt_gate) == 1.0 and float(P.phi0[1]) == 0.0  # F2 = φ∞2 always
+    rng = np.random.default_rng(19)
+    n = P.esn.W_unit.shape[0]
+    X = jnp.asarray(rng.uniform(-0.5, 0.5, n))
+    W = jnp.asarray(rng.normal(size=(2, n)))
+    # at rest on a resting reference: e1 = 0, α1 = v1 = 0, so e2 = x2 = 0 and ē2 = −χ2
+    meas = Measurement(jnp.asarray(5.0), jnp.zeros(4), jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(30.0),
+                       jnp.asarray(0.0))
+
+    @jax.jit
+    def step(leak, ebar2):
+        s = DSCState(jnp.zeros((4, 2)), X, W, jnp.zeros(4), jnp.stack([0.0, -ebar2, 0.0, 0.0]))
+        new, _, info = ANC.step(P._replace(adapt_leak=leak), s, meas, cfg)
+        return new.W, info.e
+
+    for share, g in ((0.95, 0.5), (1.5, 0.0)):
+        ebar2 = share * F2
+        assert g == pytest.approx(min(max((F2 - ebar2) / (eps * F2), 0.0), 1.0), abs=1e-12)
+        W0, e = (np.asarray(a) for a in step(0.0, ebar2))
+        W1, e_leak = (np.asarray(a) for a in step(1.0, ebar2))
+        np.testing.assert_array_equal(e, e_leak)
+        assert abs(e[1]) == 0.0 and abs(e[3]) < 0.5 * (1.0 - eps) * F4  # ē4 = e4: Ŵ2's gate open
+        # the leak-free update of σ-modification with the gated drives ē2·g and ē4
+        Wn, Phi = np.asarray(W), np.asarray(X)
+        free = np.stack([Wn[0] + h * P.gamma[0] * (ebar2 * g * Phi - P.sigma[0] * Wn[0]),
+                         Wn[1] + h * P.gamma[1] * (e[3] * Phi - P.sigma[1] * Wn[1])])
+        np.testing.assert_allclose(W0, free, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(W1[0], W0[0] * (1.0 - (h / tau) * (1.0 - g)), rtol=1e-12, atol=0.0)
+        assert np.max(np.abs(W1[0] / W0[0] - 1.0)) > 1e-3  # the leak is visible (2.5e-3 / 5e-3)
+        np.testing.assert_array_equal(W1[1], W0[1])  # open gate: a factor of exactly 1.0
+
+
 @pytest.mark.slow
 def test_gate_and_braking_leave_a_nominal_run_bitwise_unchanged(default):
     """Inside (1 − ε)·F_i the gate is exactly 1 (so the leak factor too) and the braking curve is not used

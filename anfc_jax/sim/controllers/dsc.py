@@ -176,9 +176,10 @@ def _dsc_step(funnel_on: bool):
         dW = jnp.stack([p.gamma[0] * (law.g2 * Phi - p.sigma[0] * s.W[0]),
                         p.gamma[1] * (law.g4 * Phi - p.sigma[1] * s.W[1])])
         new_W = s.W + cfg.h * dW
-        if funnel_on:  # adapt_leak: where the §4d gate closes, Ŵ_j also relaxes to 0 with time constant τ (§4f);
-            # a factor, exactly 1.0 where the gate is open or the leak off (bitwise neutral)
-            new_W = new_W * (1.0 - (cfg.h * p.adapt_leak / p.rec_tau) * (1.0 - law.gate))[:, None]
+        # adapt_leak: where the §4d gate closes, Ŵ_j also relaxes to 0 with time constant τ = rec_tau (§4f), in
+        # ANFC and ANC alike (ANC's own gate on ANFC's funnel regions, ANFC's rec_tau and adapt_leak: §4c);
+        # a factor, exactly 1.0 where the gate is open or the leak off (bitwise neutral)
+        new_W = new_W * (1.0 - (cfg.h * p.adapt_leak / p.rec_tau) * (1.0 - law.gate))[:, None]
         wnorm = jnp.sqrt(jnp.sum(jnp.square(s.W), axis=-1))
         du = jnp.clip(law.u, -meas.u_max, meas.u_max) - law.u
         new_chi = _chi_step(p, s.chi, law.c, du, cfg.h)
