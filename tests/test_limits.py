@@ -20,8 +20,8 @@ def default():
 
 
 def _with(p, **kw):
-    """``p`` with the same DSC-table values in ANFC and ANC (brake, brake_gate, adapt_leak are ANFC's: funnel
-    fields)."""
+    """``p`` with the same DSC-table values in ANFC and ANC (brake, brake_gate, adapt_leak are funnel fields,
+    written in [anfc] only: ANC takes adapt_leak from there; brake and brake_gate act on the funnel law only)."""
     anc = {k: v for k, v in kw.items() if k not in ("brake", "brake_gate", "adapt_leak")}
     return p.replace(anfc=dataclasses.replace(p.anfc, **kw), anc=dataclasses.replace(p.anc, **anc))
 

@@ -21,7 +21,9 @@ def matched_anc(anfc: DSCSpec, gain_form: str) -> DSCSpec:
     exact inside a constant funnel) or −(k_i/φ∞_i²)·e_i ("paper"), so ANC gets k_i/φ∞_i or
     k_i/φ∞_i². ANFC's adaptation drive ξ(1+|z|)z ≈ e/F², so Ŵ̇_j = (Γ_j/φ∞²)·[e·Φ − σ_j·φ∞²·Ŵ_j]
     with φ∞ of surface 2j: ANC gets Γ_j/φ∞² and σ_j·φ∞² (same drive and same leak rate Γσ).
-    CTDs, m and the funnel fields (unused by ANC) are ANFC's.
+    CTDs, m and the funnel fields are ANFC's: ANC has no funnel, but its adaptation gate (adapt_gate, its own
+    field) acts on ANFC's funnel regions, and it leaks with ANFC's adapt_leak and rec_tau where that gate closes
+    (§4f); brake and brake_gate act on the funnel law only.
     """
     if gain_form not in GAIN_FORMS:
         raise ValueError(f"sim.gain_form must be one of {GAIN_FORMS}, got {gain_form!r}")

@@ -114,9 +114,11 @@ RULES: dict = {
         "brake": number("in [0, 1]", funnel=True,
                         note="share of u_max the braking curve beyond the funnel uses; 0 = off"),
         "brake_gate": number("in [0, 1]", funnel=True,
-                             note="no adaptation while the braking curve sets v1: 1 = on, 0 = off"),
+                             note="no adaptation while the braking curve sets v1: 1 = on, 0 = off; ANFC only, ANC has "
+                                  "no braking curve"),
         "adapt_leak": number("in [0, 1]", funnel=True,
-                             note="the weights relax with 1/rec_tau where adapt_gate closes: 1 = on, 0 = off"),
+                             note="the weights relax with 1/rec_tau where adapt_gate closes: 1 = on, 0 = off; ANC takes "
+                                  "this one and leaks where its own gate closes"),
         "ref_ff": choice(REF_FF, doc="reference feed-forward: ctd = through the CTDs (the print), exact = the "
                                      "reference's own derivatives"),
     },

@@ -46,8 +46,8 @@ class DSCSpec:
     aw: float = 1.0  # saturation compensation (docs/derivation.md §4b): 1 = on, 0 = off (the print)
     adapt_gate: float = 0.0  # adaptation only inside (1 − ε)·F_i (derivation §4d): 1 = on, 0 = off (the print)
     brake: float = 0.0  # share of u_max/(J_m + J_l) of the braking curve beyond the funnel (§4f); 0 = off (the print)
-    brake_gate: float = 0.0  # no adaptation while the braking curve sets v1 (derivation §4f): 1 = on, 0 = off
-    adapt_leak: float = 0.0  # Ŵ_j relaxes with 1/rec_tau where the adaptation gate closes (derivation §4f): 1 = on
+    brake_gate: float = 0.0  # no adaptation while the braking curve sets v1 (derivation §4f): 1 = on, 0 = off; ANFC only (ANC has no braking curve)
+    adapt_leak: float = 0.0  # Ŵ_j relaxes with 1/rec_tau where the adaptation gate closes (derivation §4f): 1 = on; ANC takes ANFC's (funnel field) and leaks where its own gate closes
     ref_ff: str = "ctd"  # reference feed-forward (docs/derivation.md §4e): "ctd" (the print) or "exact"
 
 

@@ -87,8 +87,8 @@ class DSCParams(NamedTuple):
     aw: float = 1.0  # saturation compensation (docs/derivation.md §4b): 1 = on, 0 = off (the print)
     adapt_gate: float = 0.0  # adaptation only inside (1 − ε)·F_i (§4d): 1 = on, 0 = off (the print)
     brake: float = 0.0  # share of u_max/(J_m + J_l) of the braking curve beyond the funnel (§4f); 0 = off (the print)
-    brake_gate: float = 0.0  # no adaptation while the braking curve sets v1 (§4f): 1 = on, 0 = off (the print)
-    adapt_leak: float = 0.0  # Ŵ_j relaxes with 1/rec_tau where the §4d gate closes (§4f): 1 = on, 0 = off (the print)
+    brake_gate: float = 0.0  # no adaptation while the braking curve sets v1 (§4f): 1 = on, 0 = off (the print); ANFC only
+    adapt_leak: float = 0.0  # Ŵ_j relaxes with 1/rec_tau where the §4d gate closes (§4f): 1 = on, 0 = off (the print); ANFC and ANC
     ff: float = 0.0  # reference feed-forward (§4e): 0 = through the CTDs ("ctd", the print), 1 = exact ("exact")
 
 
