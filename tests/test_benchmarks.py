@@ -135,3 +135,31 @@ def test_numpy_reference_has_the_shaft_damping():
     assert np.max(np.abs(undamped.x - o.x)) > 1e-6  # the damping moved the runs
     with pytest.raises(ValueError, match="c_s"):
         run(plant, params, structure=(True, "blend", True, False))
+
+
+def test_reentry_bound_is_the_rigid_body_first_entry_of_solve_ivp():
+    """benchmarks/reentry_bound.first_entry against an independent integration: J·θ̈ = ±u_max − b·θ̇
+    (full torque toward the reference), solve_ivp's event |θ − x_d| = F; a lag of 5 rad from rest, one
+    of 5 rad starting 10 rad/s the wrong way (it must first turn round), and the mirror image (same time)."""
+    from scipy.integrate import solve_ivp
+
+    import reentry_bound as rb
+
+    J, b, u, F = 0.21, 1.0, 30.0, 0.02
+    V, tau = u / b, J / b
+    t = np.arange(0.0, 3.0, 1e-4)
+    for theta0, v0 in ((-5.0, 0.0), (-5.0, -10.0), (5.0, 10.0)):
+        s = np.sign(-theta0)
+        ev = lambda _t, y: abs(y[0]) - F
+        ev.terminal = True
+        sol = solve_ivp(lambda _t, y: [y[1], (s * u - b * y[1]) / J], (0.0, 3.0), [theta0, v0], events=ev,
+                        rtol=1e-10, atol=1e-12)
+        want = float(sol.t_events[0][0])
+        got = rb.first_entry(t, theta0, v0, np.zeros_like(t), np.full_like(t, F), V, tau)
+        assert abs(got - want) <= 1e-4, (theta0, v0, got, want)  # the first grid time at or after the event
+    # turning round costs time, a start already moving toward the reference saves it
+    rest = rb.first_entry(t, -5.0, 0.0, 0 * t, F + 0 * t, V, tau)
+    assert rb.first_entry(t, -5.0, -10.0, 0 * t, F + 0 * t, V, tau) > rest > rb.first_entry(t, -5.0, 10.0, 0 * t, F + 0 * t, V, tau)
+    # a reference that runs toward the load meets it sooner; one that never comes within reach: inf
+    assert rb.first_entry(t, -5.0, 0.0, -3.0 * t, F + 0 * t, V, tau) < rb.first_entry(t, -5.0, 0.0, 0 * t, F + 0 * t, V, tau)
+    assert rb.first_entry(t, -5.0, 0.0, 40.0 * t, F + 0 * t, V, tau) == np.inf
