@@ -8,7 +8,7 @@
   reference shapes share one compiled program for the whole session (a new horizon, transient
   or structure is a new compilation, a few seconds each on a 2-core machine);
 - one persistent compilation cache for the whole session: the test processes (every
-  pytest-xdist worker) write every program they compile into it, and
+  pytest-xdist worker) write the programs that take a second or more to compile into it, and
   ``subprocess_env``, the environment of every test's subprocesses, points them to it, so a
   program that one process compiled is loaded, not compiled, by the next (a subprocess that
   repeats an in-process run, a worker that meets another worker's tuning job).
@@ -76,15 +76,9 @@ def _cache_dir(tmp_path_factory) -> str:
 
 @pytest.hookimpl(trylast=True)  # after the tmp_path plugin has set up the session's folders
 def pytest_configure(config):
-    """The test process itself uses the session's cache (before any test compiles): every program
-    it compiles is written, and loaded by the other workers, later tests and subprocesses."""
+    """The test process itself uses the session's cache (before any test compiles): jax's defaults
+    (programs of >= 1 s compile time) are written, and loaded by the other workers and subprocesses."""
     jax.config.update("jax_compilation_cache_dir", _cache_dir(config._tmp_path_factory))
-    # every program, not only those of >= 1 s (jax's default): with the older emitters most forward
-    # programs compile in 0.3-1 s, and 306 compilations of the suite repeated a program that the
-    # other worker or an earlier test had compiled under the same cache key (44 s of compilation in
-    # a contended profile). Measured on the 2-core machine, -n 2: 406 -> 398 s, 765 -> 743 s user CPU.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 
 @pytest.fixture(scope="session")
