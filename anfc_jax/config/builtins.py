@@ -76,7 +76,7 @@ def _default() -> Preset:
     # (≈ 0.024 rad, no saturation) and leave the steady state unchanged (docs/derivation.md §8).
     phi0 = (0.12, 0.0, 0.0, 0.0)
     # at the limits (docs/derivation.md §4d–4f, issue 19): the exact reference feed-forward, adaptation only
-    # inside (1 − ε)·F_i, and beyond F1 the braking curve at half the torque the reference leaves; since the
+    # inside (1 − ε)·F_i, and beyond F1 the braking curve, which brakes on half of u_max less the reference's own demand; since the
     # realistic-sensor tail (§4f) no adaptation while the curve acts, and the weights forget
     # with τ = rec_tau where the adaptation gate is closed
     anfc = DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM, phi0=phi0,
