@@ -233,6 +233,55 @@ def test_adapt_leak_acts_in_anc_where_its_gate_closes(default):
         np.testing.assert_array_equal(W1[1], W0[1])  # open gate: a factor of exactly 1.0
 
 
+
+def test_inner_floor_is_the_linear_law_beyond_the_inner_funnels(default):
+    """One ANFC step by hand (derivation §4f, ``inner_floor``): at rest on a resting reference with the load
+    speed x2 beyond F2, e1 = 0 and α1 = 0, so e2 = x2 and, with Ŵ = 0 and the CTDs at 0, α2 = x1 + (J_l/k)·v2 +
+    (b_l/k)·x2 gives v2 from e3 = x3 − α2. Off: the widened funnel law, −(1 − ε)·k2·sign(e2) (|z2| = (1 − ε)/ε).
+    On: the linear law at the nominal gain, −(k2/F2)·e2 (derived form, constant F2). Inside (1 − ε)·F2 the
+    switch changes no bit."""
+    from anfc_jax.sim.controllers import Measurement
+    from anfc_jax.sim.controllers.dsc import ANFC, DSCState
+
+    P = default.params("anfc")
+    cfg = default.sim
+    assert cfg.gain_form == "derived" and float(P.phi0[1]) == 0.0 and float(P.inner_floor) == 0.0
+    eps, k2, F2 = float(P.rec_eps), float(P.k[1]), float(P.phiinf[1])
+    m = P.model
+    n = P.esn.W_unit.shape[0]
+
+    @jax.jit
+    def step(on, x2):
+        meas = Measurement(jnp.asarray(5.0), jnp.stack([0.0, x2, 0.0, 0.0]), jnp.asarray(0.0), jnp.asarray(0.0),
+                           jnp.asarray(30.0), jnp.asarray(0.0))
+        s = DSCState(jnp.zeros((4, 2)), jnp.zeros(n), jnp.zeros((2, n)), jnp.zeros(4), jnp.zeros(4))
+        new, u, info = ANFC.step(P._replace(inner_floor=on), s, meas, cfg)
+        return new, u, info.e
+
+    def v2(x2, on):
+        e = np.asarray(step(on, x2)[2])
+        assert e[0] == 0.0 and e[1] == pytest.approx(x2, abs=1e-15)
+        return (-e[2] - (float(m.b_l) / float(m.k)) * x2) * float(m.k) / float(m.J_l)
+
+    for sign in (1.0, -1.0):
+        x2 = sign * 3.0 * F2
+        assert v2(x2, 0.0) == pytest.approx(-(1.0 - eps) * k2 * sign, rel=1e-9)
+        assert v2(x2, 1.0) == pytest.approx(-(k2 / F2) * x2, rel=1e-9)  # 3/(1 − ε) = 3.3× stronger
+    inside = 0.5 * F2
+    off, on = step(0.0, inside), step(1.0, inside)
+    for a, b in zip(jax.tree_util.tree_leaves(off), jax.tree_util.tree_leaves(on)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # rollout() compiles the floor's terms only where some concrete params.inner_floor is not 0
+    from anfc_jax.sim import references
+    from anfc_jax.sim.rollout import narrow
+
+    ref = references.paper_case("case1", default.ramp)
+    assert not narrow(cfg, default.plant, ref, P).inner_floor
+    assert narrow(cfg, default.plant, ref, P._replace(inner_floor=1.0)).inner_floor
+    assert not narrow(cfg, default.plant, ref, default.params("pid")).inner_floor
+    assert narrow(cfg, default.plant, ref).inner_floor  # params unknown (traced): kept
+
+
 @pytest.mark.slow
 def test_gate_and_braking_leave_a_nominal_run_bitwise_unchanged(default):
     """Inside (1 − ε)·F_i the gate is exactly 1 (so the leak factor too) and the braking curve is not used

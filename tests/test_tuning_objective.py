@@ -93,6 +93,7 @@ def test_static_structure_covers_every_case_of_the_stream():
     assert full.plant_structure == PlantStructure(stribeck=False, backlash="blend", disturbance=True,
                                                   shaft_damping=False)
     assert full.chirp and not full.model_damping  # default: c_s = 0 in [plant] and [model]
+    assert not full.inner_floor  # default: [anfc] inner_floor = 0, the law's floor terms left out
     some = data.training_stream(pre, 0, 0.2, families=("sine", "multisine"), kinds=("nominal", "perturbed"))
     narrow = data.structure(cfg, some)
     assert narrow.plant_structure == PlantStructure(stribeck=False, backlash="smooth", disturbance=False,
@@ -100,7 +101,7 @@ def test_static_structure_covers_every_case_of_the_stream():
     assert not narrow.chirp
     for step in range(5):  # every later batch fits the probed structure
         c = some.batch(step, 4)
-        assert rollout.narrow(cfg, c.plants, c.refs, model=pre.model) == narrow
+        assert rollout.narrow(cfg, c.plants, c.refs, model=pre.model, inner_floor=pre.anfc.inner_floor) == narrow
     damped = data.structure(cfg, data.training_stream(presets.get("heavy"), 0, 0.2))  # c_s > 0 in both tables
     assert damped.plant_structure.shaft_damping and damped.model_damping
 

@@ -65,6 +65,7 @@ RULES: dict = {
         "ctd_m": flag(stored=False, doc="derived from the controller's CTD exponents by rollout (static structure)"),
         "model_damping": flag(stored=False, doc="derived from the controller's model c_s by rollout (static structure)"),
         "ref_ff": flag(stored=False, doc="derived from the DSC controller's ref_ff by rollout (static structure)"),
+        "inner_floor": flag(stored=False, doc="derived from the DSC controller's inner_floor by rollout (static structure)"),
         "demand": flag(stored=False, doc="set by `anfc compare --demand` (over-limit metrics; static structure)"),
     },
     PlantParams: {
@@ -119,6 +120,9 @@ RULES: dict = {
         "adapt_leak": number("in [0, 1]", funnel=True,
                              note="the weights relax with 1/rec_tau where adapt_gate closes: 1 = on, 0 = off; ANC takes "
                                   "this one and leaks where its own gate closes"),
+        "inner_floor": number("in [0, 1]", funnel=True,
+                              note="beyond (1 - rec_eps)·F_i of surfaces 2-4 at least the linear law at the nominal "
+                                   "gain: 1 = on, 0 = off; ANFC only"),
         "ref_ff": choice(REF_FF, doc="reference feed-forward: ctd = through the CTDs (the print), exact = the "
                                      "reference's own derivatives"),
     },

@@ -89,6 +89,7 @@ class DSCParams(NamedTuple):
     brake: float = 0.0  # share of u_max/(J_m + J_l) of the braking curve beyond the funnel (§4f); 0 = off (the print)
     brake_gate: float = 0.0  # no adaptation while the braking curve sets v1 (§4f): 1 = on, 0 = off (the print); ANFC only
     adapt_leak: float = 0.0  # Ŵ_j relaxes with 1/rec_tau where the §4d gate closes (§4f): 1 = on, 0 = off (the print); ANFC and ANC
+    inner_floor: float = 0.0  # beyond (1 − ε)·F_i, i = 2..4, at least the linear law c_i·|e_i| (§4f): 1 = on, 0 = off (the print); ANFC only
     ff: float = 0.0  # reference feed-forward (§4e): 0 = through the CTDs ("ctd", the print), 1 = exact ("exact")
 
 
@@ -161,6 +162,8 @@ class SimConfig:
     # concrete model c_s is 0; traced values keep them, and c_s = 0 then adds an exact 0)
     ref_ff: Optional[str] = None  # "ctd" or "exact": the DSC law's reference feed-forward known in every run
     # (rollout() narrows it from concrete params.ff); None: read from params.ff (traced, both terms compiled)
+    inner_floor: bool = True  # the DSC law has the inner_floor terms (§4f; rollout() drops them when every
+    # concrete params.inner_floor is 0, the tuner when its preset's is: the program before the switch existed)
     demand: bool = False  # the loop evaluates the rigid-body torque demand of the reference at every sample
     # and adds the over-limit metrics (metrics.demand_*; `anfc compare --demand`)
 

@@ -246,7 +246,7 @@ def trim_reference(ref):
                         move_dx=take(ref.move_dx, keep_m))
 
 
-def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None) -> SimConfig:
+def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inner_floor=None) -> SimConfig:
     """``cfg`` with the static structure of concrete ``plant``, ``ref`` and controller ``params``
     (one run or a stacked batch): plant terms and the reference's chirp that are exactly zero
     in every run are left out of the program, which gives the same bits (x + 0·y = x); a CTD
@@ -255,7 +255,9 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None) -> 
     as in the tuner) with c_s = 0 in every run leaves the law's damping terms out: the program
     before c_s existed (with them and c_s = 0 the law differs by an ulp now and then, since the
     compiler contracts the other terms differently). Traced values (inside jit, vmap or grad)
-    keep the generic structure; a structure already narrowed is kept."""
+    keep the generic structure; a structure already narrowed is kept. The DSC law's ``inner_floor``
+    terms are left out where every concrete ``params.inner_floor`` (or ``inner_floor``, where the
+    params will be traced) is 0, and for params without the field (PID)."""
     if cfg.plant_structure == GENERIC:
         cfg = cfg.replace(plant_structure=plant_mod.structure_of(plant))
     mdl = getattr(params, "model", None) if model is None else model
@@ -265,6 +267,10 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None) -> 
         cfg = cfg.replace(chirp=False)
     if cfg.ctd_m is None and _all_equal(getattr(params, "m", None), ctd_mod.SQRT_CHAIN_M):
         cfg = cfg.replace(ctd_m=ctd_mod.SQRT_CHAIN_M)
+    if cfg.inner_floor:
+        floor = inner_floor if inner_floor is not None else getattr(params, "inner_floor", None if params is None else 0.0)
+        if _all_equal(floor, 0.0):
+            cfg = cfg.replace(inner_floor=False)
     if cfg.ref_ff is None:
         ff = getattr(params, "ff", None)
         for value, mode in zip((0.0, 1.0), REF_FF):

@@ -90,6 +90,12 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
             on = (jnp.abs(e) > (1.0 - p.rec_eps) * F) & (V > jnp.abs(v))
             braking_on.append(on)
             v = jnp.where(on, -jnp.sign(e) * V, v)
+        elif cfg.inner_floor:  # inner_floor: beyond (1 − ε)·F_i at least the linear law at the nominal
+            # small-signal gain (§4f); the funnel law where it is off or inside (static: rollout() leaves the
+            # terms out where every concrete params.inner_floor is 0)
+            lin = (((p.k[i] / F if paper else p.k[i]) - Fdot) / F) * jnp.abs(e)
+            floor_on = (p.inner_floor > 0) & (jnp.abs(e) > (1.0 - p.rec_eps) * F) & (lin > jnp.abs(v))
+            v = jnp.where(floor_on, -jnp.sign(e) * lin, v)
         g = gate(i, ebar)
         gates.append(g)
         if braking_on:  # while the braking curve acts, e2..e4 are its own transient, not the unknown terms (§4f)
