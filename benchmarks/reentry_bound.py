@@ -1,6 +1,6 @@
 """How fast could any controller re-enter F1 after the torque demand? A lower bound for `anfc compare --demand`.
 
-    python benchmarks/reentry_bound.py OUT_DIR [--controllers anfc,anc,pid] [--json FILE]
+    python benchmarks/reentry_bound.py OUT_DIR [--controllers anfc,anc,pid] [--out FILE.json]
 
 OUT_DIR is the folder of an `anfc compare --demand ...` run (its config.json and runs.csv). For every
 dwelling run (``rest_s`` >= 1 s: the reference rests for 1 s or longer after its last over-limit
@@ -123,13 +123,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("out_dir")
     ap.add_argument("--controllers", default="anfc,anc,pid")
-    ap.add_argument("--json", default=None, help="write the figures here (JSON)")
+    ap.add_argument("--out", default=None, help="write the figures here (JSON)")
     a = ap.parse_args(argv)
     doc = bounds(a.out_dir, tuple(a.controllers.split(",")), log=lambda *_: None)
     print(markdown(doc))
-    if a.json:
-        with open(a.json, "w") as fh:
-            json.dump(doc, fh, indent=1)
+    if a.out:
+        from anfc_jax import files
+
+        files.write_json(a.out, doc)
     return 0
 
 

@@ -85,17 +85,18 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         zb, xib = funnel.transform(ebar, F + b, p.rec_eps)
         gains.append(((p.k[i] / (F + b) if paper else p.k[i]) - Fdot) / (F + b))
         v = (z * Fdot + w) / one_z
-        if i == 0:  # beyond the funnel the braking curve is the floor of the bounded funnel law (§4f)
-            V = braking(e, ((p.k[0] / F if paper else p.k[0]) - Fdot) / F)  # at the nominal small-signal gain
-            on = (jnp.abs(e) > (1.0 - p.rec_eps) * F) & (V > jnp.abs(v))
+        # beyond (1 − ε)·F_i the bounded funnel law gets a floor at the surface's nominal small-signal gain c
+        c = ((p.k[i] / F if paper else p.k[i]) - Fdot) / F
+        beyond = jnp.abs(e) > (1.0 - p.rec_eps) * F
+        if i == 0:  # the braking curve (§4f)
+            V = braking(e, c)
+            on = beyond & (V > jnp.abs(v))
             braking_on.append(on)
             v = jnp.where(on, -jnp.sign(e) * V, v)
-        elif cfg.inner_floor:  # inner_floor: beyond (1 − ε)·F_i at least the linear law at the nominal
-            # small-signal gain (§4f); the funnel law where it is off or inside (static: rollout() leaves the
-            # terms out where every concrete params.inner_floor is 0)
-            lin = (((p.k[i] / F if paper else p.k[i]) - Fdot) / F) * jnp.abs(e)
-            floor_on = (p.inner_floor > 0) & (jnp.abs(e) > (1.0 - p.rec_eps) * F) & (lin > jnp.abs(v))
-            v = jnp.where(floor_on, -jnp.sign(e) * lin, v)
+        elif cfg.inner_floor:  # inner_floor: the linear law c·|e| (§4f); static: rollout() leaves these terms
+            # out where every concrete params.inner_floor is 0
+            lin = c * jnp.abs(e)
+            v = jnp.where((p.inner_floor > 0) & beyond & (lin > jnp.abs(v)), -jnp.sign(e) * lin, v)
         g = gate(i, ebar)
         gates.append(g)
         if braking_on:  # while the braking curve acts, e2..e4 are its own transient, not the unknown terms (§4f)
