@@ -238,10 +238,15 @@ def test_heldout_and_paired_numbers_from_runs_csv(quick):
 
 @pytest.mark.slow
 def test_heldout_uses_the_written_tuned_presets(quick):
-    """Case 3 of the held-out set, re-run from tuned_<ctl>.toml outside the study (alone in its
-    chunk, padded differently), gives its row of runs.csv: the engine ran what the files say.
-    PID is also checked against a plain unbatched ``rollout`` (the tuned ANFC of a quick study
-    may chatter, so its unbatched rounding differences grow; PID's do not)."""
+    """Case 3 of the held-out set, re-run from tuned_<ctl>.toml outside the study in another batch
+    (first, then the second chunk's cases without case 23, the one of case 3's (family, plant kind)
+    pair: every pair once, so the chunks' static structure and compiled program), gives its row of
+    runs.csv, and so does every other case of that batch (each at another place among other
+    neighbours): the engine ran what the files say. (A run alone in its batch has a narrower
+    structure: that it gives the same bits is tests/test_core.py's
+    test_plant_structure_drops_only_zero_terms_bitwise.) PID's case 3 is also checked against a
+    plain unbatched ``rollout`` (the tuned ANFC of a quick study may chatter, so its unbatched
+    rounding differences grow; PID's do not)."""
     from anfc_jax.config import presets
     from anfc_jax.experiments import batch
     from anfc_jax.sim.rollout import rollout
@@ -253,15 +258,17 @@ def test_heldout_uses_the_written_tuned_presets(quick):
         ho = study_eval.HeldOut(**{k: tuple(v) if isinstance(v, list) else v
                                    for k, v in json.load(fh)["heldout"].items()})
     base = presets.load("default")
-    refs, plants, _ = study_eval.cases(base, ho, np.array([3]))
+    idx = np.array([3] + [i for i in range(CHUNK, 2 * CHUNK) if i != CHUNK + 3])
+    refs, plants, _ = study_eval.cases(base, ho, idx)
     spec = presets.load(str(out / "tuned_anfc.toml")).spec
     for ctl in CTLS:
         tp = presets.load(str(out / f"tuned_{ctl}.toml"))
         cfg = base.sim.replace(horizon=ho.horizon, transient=ho.transient, gain_form=tp.sim.gain_form,
                                recovery=tp.sim.recovery, record=False)
         m = batch.evaluate(ctl, cfg, batch.tile(tp.params(ctl), 1), plants, refs, spec, pad_to=CHUNK)
-        for k in ("rms_e1", "max_abs_e1", "tv_u"):
-            assert float(m[k][0]) == rows[(ctl, 3)][k]
+        for j, case in enumerate(idx):
+            for k in ("rms_e1", "max_abs_e1", "tv_u"):
+                assert float(m[k][j]) == rows[(ctl, int(case))][k], (ctl, int(case), k)
         if ctl == "pid":
             one = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], (plants, refs))
             r = rollout(ctl, tp.params(ctl), *one, spec, cfg, np.zeros(4)).metrics
