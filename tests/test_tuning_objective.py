@@ -1,6 +1,11 @@
 """The tuning objective: case streams (fresh, pure functions of seed/step/index, disjoint noise),
 the ordered loss, the loss against the rollout record, gradients against finite differences,
-two-level checkpointing, a diverging start, the optimisers. Short horizons (x64 on in conftest)."""
+two-level checkpointing, a diverging start, the optimisers. Short horizons (x64 on in conftest).
+
+The jobs that compile a gradient are the tuning jobs of ``anfc study --quick`` (tests/test_study.py):
+its training horizon and batch and each controller's study parameter space (``study_tune.study_space``),
+so this file's ANFC and PID programs (the ANFC gradient ~15 s to compile on the 2-core machine) are
+the study's, compiled once in a process and written to the session's compilation cache for the other."""
 from __future__ import annotations
 
 import functools
@@ -14,11 +19,13 @@ from anfc_jax.config import presets
 from anfc_jax.experiments import families
 from anfc_jax.sim import references, rollout
 from anfc_jax.sim.params import PlantStructure
-from tuning import config, data, loss as loss_mod, optimize, problem
+from tuning import config, data, loss as loss_mod, optimize, problem, study as study_mod
 from tuning.engine import Engine
 
-H = 0.3  # s: short horizon for everything that compiles a gradient
-B = 3
+H = study_mod.QUICK["train_horizon"]  # 0.5 s: the training horizon of every job that compiles a gradient
+B = study_mod.QUICK["train_batch"]  # 4
+STUDY_PARAMS = {"anfc": "k,lam,phiinf2,phiinf3,phiinf4", "pid": "kp,ki,kd,kv,ka"}  # study_tune.study_space
+TRANSIENT = 0.2  # s: inside H, so the after-transient figures have samples
 
 
 def _row(tree, i):
@@ -32,15 +39,35 @@ def _sigs(cases) -> set:
 
 
 @functools.lru_cache(maxsize=None)
-def _job(preset_name="default", params="k,phiinf2,lam1_2", segment=0, controller="anfc"):
-    """(setup, engine, objective on the training horizon, u of the preset) of one small job."""
-    c = config.TuneConfig(preset=preset_name, controller=controller, params=params, horizon=H, batch=B, val_n=B,
-                          val_horizon=0.5, init="start", segment=segment)
+def _job(controller="anfc"):
+    """(setup, engine, objective on the training horizon, u of the preset) of the study's job of
+    ``controller`` (its training Static: the study's start differs only in the traced parameters)."""
+    c = config.TuneConfig(preset="default", controller=controller, params=STUDY_PARAMS[controller], horizon=H,
+                          batch=B, val_n=study_mod.QUICK["val_n"], val_horizon=study_mod.QUICK["val_horizon"],
+                          init="start")
     s = config.validate(c)
     eng = Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
     pre = s.preset
     obj = eng.objective(pre.params(controller), pre.sim.gain_form, validation=False)
     return s, eng, obj, jnp.asarray(s.space.encode(pre.params(controller)))
+
+
+@functools.lru_cache(maxsize=None)
+def _after_transient():
+    """(objective, recording SimConfig) of the ANFC job with the transient at TRANSIENT: its
+    evaluate() and a recorded batch rollout of the same cases are one program each, shared by the
+    two tests that hold the objective against the rollout. The transient enters only the
+    after-transient figures (max|e1|), not the trajectory, the loss sums or TV(u)."""
+    s, eng, obj, u = _job()
+    cfg = obj.static.cfg.replace(transient=TRANSIENT)
+    vobj = problem.make_objective(s.space, cfg, s.settings.lc, s.preset.params("anfc"), s.preset.spec)
+    return vobj, cfg.replace(record=True)
+
+
+def _recorded(params, cases, spec):
+    """The recorded rollout of every case of ``cases`` (one batch; parameters shared)."""
+    _, rcfg = _after_transient()
+    return rollout.batch_rollout("anfc", rcfg, params, cases.plants, cases.refs, spec, axes=(None, 0, 0, None))
 
 
 # ------------------------------------------------------------------ the case streams
@@ -68,12 +95,12 @@ def test_streams_are_pure_functions_of_seed_step_and_index():
     assert len(set(blk)) == 20
 
 
-def test_sensor_noise_paths_are_disjoint_between_streams():
+def test_sensor_noise_paths_are_disjoint_between_streams():  # horizons H: the cases' programs of the jobs below
     pre = presets.get("realistic").replace(sensor=dataclasses_replace_noise(presets.get("realistic").sensor))
-    tr = data.training_stream(pre, 0, 0.2).batch(0, 4).sensors.seed
-    tr2 = data.training_stream(pre, 0, 0.2).batch(1, 4).sensors.seed
-    val = data.validation_set(pre, 0, 4, 0.2).sensors.seed
-    ho = data.holdout_stream(pre, 0, 0.2).cases(range(4)).sensors.seed
+    tr = data.training_stream(pre, 0, H).batch(0, 4).sensors.seed
+    tr2 = data.training_stream(pre, 0, H).batch(1, 4).sensors.seed
+    val = data.validation_set(pre, 0, 4, H).sensors.seed
+    ho = data.holdout_stream(pre, 0, H).cases(range(4)).sensors.seed
     seeds = [np.asarray(x).tolist() for x in (tr, tr2, val, ho)]
     flat = sum(seeds, [])
     assert len(set(flat)) == len(flat)  # every run its own noise path, none shared between the sets
@@ -88,8 +115,8 @@ def dataclasses_replace_noise(sensor):
 
 def test_static_structure_covers_every_case_of_the_stream():
     pre = presets.get("default")
-    cfg = pre.sim.replace(horizon=0.2)
-    full = data.structure(cfg, data.training_stream(pre, 0, 0.2))
+    cfg = pre.sim.replace(horizon=H)  # H: the stream's cases are the jobs' below (no new program)
+    full = data.structure(cfg, data.training_stream(pre, 0, H))
     assert full.plant_structure == PlantStructure(stribeck=False, backlash="blend", disturbance=True,
                                                   shaft_damping=False)
     assert full.chirp and not full.model_damping  # default: c_s = 0 in [plant] and [model]
@@ -102,7 +129,7 @@ def test_static_structure_covers_every_case_of_the_stream():
     for step in range(5):  # every later batch fits the probed structure
         c = some.batch(step, 4)
         assert rollout.narrow(cfg, c.plants, c.refs, model=pre.model, inner_floor=pre.anfc.inner_floor) == narrow
-    damped = data.structure(cfg, data.training_stream(presets.get("heavy"), 0, 0.2))  # c_s > 0 in both tables
+    damped = data.structure(cfg, data.training_stream(presets.get("heavy"), 0, H))  # c_s > 0 in both tables
     assert damped.plant_structure.shaft_damping and damped.model_damping
 
 
@@ -162,18 +189,17 @@ def test_nothing_counts_after_divergence():
 def test_online_loss_matches_the_rollout_record():
     s, eng, obj, u = _job()
     cases = eng.train_batch(0)
-    _, runs = obj.evaluate(u, cases)
+    _, runs = _after_transient()[0].evaluate(u, cases)  # the job's TV(u) (evaluate's program of the next test)
     ratio = 0.9 * float(np.sum(runs["tv_u"]) / np.sum(cases.tv_ref))  # a budget 10 % below the batch's TV
     cases = cases.with_budget(ratio, 0.0)
     L, parts = obj.value(u, cases)
-    pre = s.preset
-    cfg = obj.static.cfg.replace(record=True)
     lc = s.settings.lc
     params = obj.params(u)  # the same (round-tripped) parameters
+    recs = _recorded(params, cases, s.preset.spec).record  # the rollout's own loop, one run per case
     per_run, tvs = [], []
     for b in range(B):
         plant = _row(cases.plants, b)
-        rec = rollout.rollout("anfc", params, plant, _row(cases.refs, b), pre.spec, cfg).record
+        rec = _row(recs, b)
         assert not np.asarray(rec.diverged).any()
         e, F, u_rec, uc = np.asarray(rec.e), np.asarray(rec.F), np.asarray(rec.u), np.asarray(rec.u_cmd)
         bar = lc.softness * np.logaddexp(0, (np.abs(e) / F - lc.onset) / lc.softness)  # own F2..F4 = spec here
@@ -196,12 +222,10 @@ def test_online_loss_matches_the_rollout_record():
 
 def test_evaluate_reports_the_rollout_metrics():
     s, eng, obj, u = _job()
-    cases = eng.val_cases
-    cfg = eng.cfg_val.replace(gain_form=s.preset.sim.gain_form, transient=0.2)  # samples after the transient
-    vobj = problem.make_objective(s.space, cfg, s.settings.lc, s.preset.params("anfc"), s.preset.spec)
+    cases = eng.train_batch(0)
+    vobj, _ = _after_transient()  # samples after the transient
     loss, runs = vobj.evaluate(u, cases)
-    res = rollout.batch_rollout("anfc", cfg, vobj.params(u), cases.plants, cases.refs, s.preset.spec,
-                                axes=(None, 0, 0, None))
+    res = _recorded(vobj.params(u), cases, s.preset.spec)  # its metrics are those of record=False (the same acc)
     m = {k: np.asarray(v) for k, v in res.metrics.items()}
     np.testing.assert_allclose(runs["viol"][:, 0], m["violation_fraction"], rtol=1e-12)
     assert np.all(m["max_abs_e1_after"] > 0)
@@ -220,16 +244,21 @@ def test_gradient_matches_central_finite_differences():
     # fine structure: central differences converge to the AD gradient only for small steps
     # (measured: rel. error 8e-4 at 1e-5, 2e-6 at 1e-6, 1e-6 at 1e-7).
     eps = 1e-7
+    # the gains k, the widths φ∞2..4 and λ1 (which the loss does not depend on): the study's space
+    # also holds λ2..4, whose entries are 1e-6..1e-2 here, where the difference quotient's rounding
+    # floor (below) would decide them, not rtol; they are left out
+    idx = [i for i, n in enumerate(s.space.names) if n[:1] == "k" or n.startswith(("phiinf", "lam1_"))]
+    assert len(idx) == 4 + 3 + 4
     fd = []
-    for i in range(u.size):
+    for i in idx:
         d = jnp.zeros_like(u).at[i].set(eps)
         fd.append((float(obj.value(u + d, cases)[0]) - float(obj.value(u - d, cases)[0])) / (2 * eps))
     # a parameter the loss does not depend on has g = 0 exactly, and its difference quotient is the
-    # rounding of the two loss values over 2·eps (measured 5.6e-10: 1.1e-16 in L = 0.24): the
-    # absolute bound is that noise floor, 16 ulp of L over 2·eps (3.6e-8); every other entry is
-    # >= 0.04 here, so rtol decides them
+    # rounding of the two loss values over 2·eps (measured <= 2.8e-9: 10 ulp of L = 0.28): the
+    # absolute bound is that noise floor, 16 ulp of max(L, 1) over 2·eps (1.8e-8); every other
+    # entry is >= 0.049 here (measured rel. error <= 1e-6), so rtol decides them
     noise = 16 * np.finfo(float).eps * max(abs(float(L)), 1.0) / (2 * eps)
-    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5, atol=noise)
+    np.testing.assert_allclose(np.asarray(g)[idx], fd, rtol=1e-5, atol=noise)
 
 
 @pytest.mark.slow
@@ -237,11 +266,11 @@ def test_two_level_checkpointing_gives_the_same_gradient():
     """Segments of 70 samples, each checkpointed (tuning/loss_scan.py), give the one-level gradient.
     On PID's job: the segmenting wraps the loop's whole carry, the same for every controller, and
     PID's two gradient programs compile in seconds where ANFC's segmented one took a minute here."""
-    s, eng, obj, u = _job(params="kp,ki,kd", controller="pid")
+    s, eng, obj, u = _job("pid")
     cases = eng.train_batch(0)
     (L, _), g = obj.value_and_grad(u, cases)
     seg = problem.make_objective(s.space, obj.static.cfg, s.settings.lc, obj.base, obj.spec, segment=70)
-    assert seg.static.segment == 70  # 4 segments of 70 samples and a tail of 20
+    assert seg.static.segment == 70 and seg.static.cfg.n_steps == 500  # 7 segments of 70 samples and a tail of 10
     (L2, _), g2 = seg.value_and_grad(u, cases)
     assert float(L2) == pytest.approx(float(L), rel=1e-13)
     np.testing.assert_allclose(np.asarray(g2), np.asarray(g), rtol=1e-10)
