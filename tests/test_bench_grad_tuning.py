@@ -64,11 +64,15 @@ def test_worker_times_the_tuning_loss_and_emits_both_records(capsys):
 @pytest.mark.slow
 def test_objective_of_the_benchmark_is_the_cli_job():
     """build() makes the ANFC Objective anfc-tune makes: default parameter space, segment and
-    truncate, the same static program, batch and start point."""
+    truncate, the same static program, batch and start point. T = 50 samples, the worker test's
+    (its cases' programs); the validation set of build() (1 case over T), which the training
+    objective does not depend on: the CLI's default, 64 cases over the preset's 20 s, compiled and
+    ran a reference program of its own."""
     from tuning import config
     from tuning.engine import Engine
-    s, obj, u, cases = workers_tuning.build(40, 3, "float64")
-    c = config.TuneConfig(preset="default", controller="anfc", horizon=0.04, batch=3, init="start")
+    s, obj, u, cases = workers_tuning.build(50, 3, "float64")
+    c = config.TuneConfig(preset="default", controller="anfc", horizon=0.05, batch=3, init="start", val_n=1,
+                          val_horizon=0.05)
     s2 = config.validate(c)
     eng = Engine(s2.preset, s2.settings, log=lambda *_: None, progress=False)
     (name, params, gf), = eng.candidates()
