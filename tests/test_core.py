@@ -250,10 +250,13 @@ def test_jit_equals_no_jit(default, loop_cfg):
     np.testing.assert_allclose(np.asarray(a.record.x)[:20], np.asarray(b.record.x), rtol=1e-12, atol=1e-14)
 
 
-def test_vmap_equals_loop(default):
+def test_vmap_equals_loop(default, loop_cfg):
     # 0.5 s: the batched and the single-run programs round differently, and the loop amplifies
-    # that beyond 1e-11 within 1 s (measured at 1.02 s over LOOP_HORIZON)
+    # that beyond 1e-11 within 1 s (measured at 1.02 s over LOOP_HORIZON). The single runs are the
+    # closed-loop tests' program over LOOP_HORIZON (no compilation of their own), compared over
+    # the batch's 0.5 s: their first n samples are the same arithmetic as a 0.5 s run
     cfg = default.sim.replace(horizon=0.5)
+    n = cfg.n_steps
     P = default.params("anfc")
     scales = np.linspace(0.6, 1.5, 8)
     plants = [default.plant._replace(J_l=0.2 * s, k=1000.0 / s) for s in scales]
@@ -263,9 +266,12 @@ def test_vmap_equals_loop(default):
     f = jax.jit(jax.vmap(lambda q, pl: rollout("anfc", q, pl, ref, default.spec, cfg, jit=False)))
     batched = f(stack(params), stack(plants))
     for i in range(8):
-        one = rollout("anfc", params[i], plants[i], ref, default.spec, cfg)
-        np.testing.assert_allclose(np.asarray(batched.record.x[i]), np.asarray(one.record.x), rtol=1e-11, atol=1e-13)
-        assert float(batched.metrics["max_abs_e1"][i]) == pytest.approx(float(one.metrics["max_abs_e1"]), rel=1e-11)
+        one = rollout("anfc", params[i], plants[i], ref, default.spec, loop_cfg)
+        np.testing.assert_allclose(np.asarray(batched.record.x[i]), np.asarray(one.record.x)[:n], rtol=1e-11,
+                                   atol=1e-13)
+        # the single run's max|e1| over those n samples (what its own 0.5 s metric would be)
+        one_max = float(np.max(np.abs(np.asarray(one.record.e)[:n, 0])))
+        assert float(batched.metrics["max_abs_e1"][i]) == pytest.approx(one_max, rel=1e-11)
     assert np.ptp(np.asarray(batched.metrics["max_abs_e1"])) > 0  # the sets really differ
 
 
@@ -285,8 +291,11 @@ def test_gradients_match_finite_differences(default):
         return 1e4 * jnp.mean(r.record.e[:, 0] ** 2) + 1e-3 * jnp.mean(r.record.u ** 2)
 
     th = jnp.zeros(12)
-    g = np.asarray(jax.jit(jax.grad(loss))(th))
-    lf = jax.jit(loss)
+    # one compiled program: the loss values of the finite differences are the primal outputs of the
+    # gradient's program (the same forward arithmetic), so no separate forward loop is compiled
+    vg = jax.jit(jax.value_and_grad(loss))
+    g = np.asarray(vg(th)[1])
+    lf = lambda t: vg(t)[0]  # noqa: E731
     eps = 1e-6
     fd = np.array([(lf(th.at[i].add(eps)) - lf(th.at[i].add(-eps))) / (2 * eps) for i in range(12)])
     assert np.all(np.abs(g) > 1e-5)  # every gain, λ and φ∞ really moves the loss
