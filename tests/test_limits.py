@@ -105,11 +105,13 @@ def test_exact_feedforward_tracks_better_and_the_traced_form_is_the_same_law(def
     traced (both terms compiled, blended by ff ∈ {0, 1}) the loop is the static one to rounding."""
     cfg = default.sim.replace(horizon=2.0, transient=1.5, record=False)
     ref = references.sine(0.1, 0.25, ramp=1.0)
+    # one jitted function for both modes (ff traced: one program, traced once)
+    traced_run = jax.jit(lambda qq: rollout("anfc", qq, default.plant, ref, default.spec, cfg, jit=False).metrics)
     out = {}
     for ff in ("ctd", "exact"):
         q = _with(default, ref_ff=ff).params("anfc")
         static = rollout("anfc", q, default.plant, ref, default.spec, cfg).metrics
-        traced = jax.jit(lambda qq: rollout("anfc", qq, default.plant, ref, default.spec, cfg, jit=False).metrics)(q)
+        traced = traced_run(q)
         assert float(traced["max_abs_e1_after"]) == pytest.approx(float(static["max_abs_e1_after"]), rel=1e-9)
         out[ff] = float(static["max_abs_e1_after"])
     assert out["exact"] < 0.6 * out["ctd"]
@@ -285,8 +287,9 @@ def test_inner_floor_is_the_linear_law_beyond_the_inner_funnels(default):
 @pytest.mark.slow
 def test_gate_and_braking_leave_a_nominal_run_bitwise_unchanged(default):
     """Inside (1 − ε)·F_i the gate is exactly 1 (so the leak factor too) and the braking curve is not used
-    (nor its gate): the paper case runs are the same bits with and without all four."""
-    cfg = default.sim.replace(horizon=3.0)
+    (nor its gate): the paper case runs are the same bits with and without all four. Over the 4 s of
+    test_no_torque_spike_where_the_ramp_ends: the same compiled loops (the four are traced values)."""
+    cfg = default.sim.replace(horizon=4.0)
     ref = references.paper_case("case1", default.ramp)
     for ctl in ("anfc", "anc"):
         a = rollout(ctl, default.params(ctl), default.plant, ref, default.spec, cfg)
@@ -298,6 +301,14 @@ def test_gate_and_braking_leave_a_nominal_run_bitwise_unchanged(default):
 
 # ------------------------------------------------------------------------------- the torque-demand axis
 
+@jax.jit
+def _derivatives_on(r, ts):
+    """(ẋ_d, ẍ_d) of one reference at the times ts (one compiled program for every reference of a batch:
+    op-by-op, the 30 references of the demand test took 5 s)."""
+    _, v, a = jax.vmap(lambda s: references.value_and_derivatives(r, s))(ts)
+    return v, a
+
+
 def _fine_demand(refs, plants, horizon, dt=2.5e-4):
     """u_req/u_max on a fine grid from the hand-written derivatives (not the AD of feasibility.py)."""
     ts = jnp.arange(0.0, horizon + dt / 2, dt)
@@ -305,7 +316,7 @@ def _fine_demand(refs, plants, horizon, dt=2.5e-4):
     for j in range(np.shape(refs.offset)[0]):
         r = jax.tree_util.tree_map(lambda a: np.asarray(a)[j], refs)
         pl = jax.tree_util.tree_map(lambda a: np.asarray(a)[j], plants)
-        _, v, a = jax.vmap(lambda s: references.value_and_derivatives(r, s))(ts)
+        v, a = _derivatives_on(r, ts)
         u = np.max(np.abs((pl.J_m + pl.J_l) * np.asarray(a) + (pl.b_m + pl.b_l) * np.asarray(v))) + pl.Fc_m + pl.Fc_l
         out.append(u / pl.u_max)
     return np.array(out)
@@ -337,8 +348,9 @@ def test_demand_scaling_reaches_the_asked_demand(default):
 @pytest.mark.parametrize("which", ["p2p", "sine"])
 def test_demand_metrics_match_the_trajectory(default, which):
     """The over-limit metrics accumulated in the scan equal the same figures taken from the recorded run
-    (a p2p burst pair; a sine at ≈ 1.07× u_max, over the limit only near its demand peaks)."""
-    cfg = default.sim.replace(horizon=5.0, demand=True, div_error=np.inf)
+    (a p2p burst pair; a sine at ≈ 1.07× u_max, over the limit only near its demand peaks). Over the 6 s
+    of test_braking_curve_shortens_the_recovery_after_a_burst: the p2p run is that test's compiled loop."""
+    cfg = default.sim.replace(horizon=6.0, demand=True, div_error=np.inf)
     ref = _p2p(4.0, 0.3) if which == "p2p" else references.sine(0.5, 1 / 2.7, ramp=1.0)
     pl = default.plant
     r = rollout("anfc", default.params("anfc"), pl, ref, default.spec, cfg)
