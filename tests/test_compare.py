@@ -153,8 +153,11 @@ def test_rows_match_independent_single_runs(small_run):
         plants, _ = plant_draws.generate([case], plant_draws.PLANT_KINDS, p.plant, 20.0, 5, H,
                                          n_families=len(families.FAMILIES))
         ref = type(refs)(*[np.asarray(x)[0] for x in refs])
+        # the plant's numbers as arrays (as compare passes them): the nominal draw holds Python floats, the
+        # perturbed one NumPy scalars, which jax would trace as different (weak/strong) types and compile twice
+        plant = type(plants[0])(*[np.asarray(x, float) for x in plants[0]])
         for ctl in ("anfc", "pid"):
-            m = rollout(ctl, p.params(ctl), plants[0], ref, p.spec, cfg).metrics
+            m = rollout(ctl, p.params(ctl), plant, ref, p.spec, cfg).metrics
             row = rows[(ctl, case)]
             for k in ("max_abs_e1", "rms_e1", "peak_abs_u", "tv_u", "rms_du"):
                 assert row[k] == pytest.approx(float(m[k]), rel=1e-9, abs=1e-15), (ctl, case, k)
@@ -229,16 +232,19 @@ def test_resume_of_finished_run_recomputes_nothing(small_run, capsys):
 
 @pytest.mark.slow
 def test_real_anfc_cli_and_cases_independent_of_n(small_run, tmp_path, capsys):
-    """`anfc compare` through the main CLI; a case's row does not depend on N."""
+    """`anfc compare` through the main CLI; a case's row does not depend on N. N = 4 in one chunk of 4:
+    shards of the width of small_run's (8) and, with the chirp case 3 in it, the same static structure, so
+    small_run's compiled programs (that the narrowed structure gives the same bits is
+    test_core's test_plant_structure_drops_only_zero_terms_bitwise)."""
     from anfc_jax import cli
 
-    out = str(tmp_path / "n3")
-    rc = cli.main(["compare", "--n", "3", "--horizon", str(H), "--chunk", "4", "--seed", "5", "--no-figures",
+    out = str(tmp_path / "n4")
+    rc = cli.main(["compare", "--n", "4", "--horizon", str(H), "--chunk", "4", "--seed", "5", "--no-figures",
                    "--no-progress", "--out", out])
     assert rc == 0
     small = batch.read_csv(os.path.join(out, "runs.csv"))
     big = {(r["controller"], r["case"]): r for r in batch.read_csv(os.path.join(small_run, "runs.csv"))}
-    assert len(small) == 9
+    assert len(small) == 3 * 4
     for r in small:
         assert r == big[(r["controller"], r["case"])]
     capsys.readouterr()
