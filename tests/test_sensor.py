@@ -185,16 +185,21 @@ def test_straight_through_quantiser_and_gradient_of_a_quantised_run(default):
     assert float(sensor.quantize(0.3, step)) == pytest.approx(round(0.3 / step) * step, abs=1e-15)
     ref = references.paper_case("case1", default.ramp)
 
-    def grad_of(c, spec, horizon, scale):
-        cfg, sp = sensor.from_spec(spec)
+    def grad_fn(c, cfg, horizon, scale):
+        """The jitted gradient of the loss in the gains, a function of (θ, the SensorParams)."""
         sim = default.sim.replace(horizon=horizon, sensor=cfg)
         P = default.params(c)
 
-        def loss(th):
+        def loss(th, sp):
             q = scale(P, jnp.exp(th))
             r = rollout(c, q, default.plant, ref, default.spec, sim, jit=False, sensor=sp)
             return 1e4 * jnp.mean(r.record.e[:, 0] ** 2) + 1e-3 * jnp.mean(r.record.u ** 2)
-        return np.asarray(jax.jit(jax.grad(loss))(jnp.zeros(3 if c == "pid" else 4)))
+        grad = jax.jit(jax.grad(loss))
+        return lambda sp: np.asarray(grad(jnp.zeros(3 if c == "pid" else 4), sp))
+
+    def grad_of(c, spec, horizon, scale):
+        cfg, sp = sensor.from_spec(spec)
+        return grad_fn(c, cfg, horizon, scale)(sp)
 
     enc = dict(encoder_counts_load=64000, encoder_counts_motor=64000)
     g = grad_of("anfc", _spec(**enc, speed="filter", delay=1), 0.15, lambda P, s: P._replace(k=P.k * s))
@@ -205,8 +210,13 @@ def test_straight_through_quantiser_and_gradient_of_a_quantised_run(default):
     # the printed PID (no feed-forward): its integral term matters within 0.5 s
     pid_gains = lambda P, s: P._replace(kp=P.kp * s[0], ki=P.ki * s[1], kd=P.kd * s[2], kv=0.0, ka=0.0)
     obs = dict(speed="observer", observer_bw=500.0, delay=1)
-    gq = grad_of("pid", _spec(**enc, **obs), 0.5, pid_gains)
-    g0 = grad_of("pid", _spec(**obs), 0.5, pid_gains)
+    # g0, the loop with exact angles: the quantised loop's own program with 0 counts (the encoder then
+    # passes θ through, bit for bit, with derivative 1 whatever the straight-through rule), one compilation
+    cfg_q, sp_q = sensor.from_spec(_spec(**enc, **obs))
+    _, sp_exact = sensor.from_spec(_spec(**obs))
+    assert cfg_q.quant_load and cfg_q.quant_motor and float(sp_exact.counts_load) == float(sp_exact.counts_motor) == 0
+    pid_grad = grad_fn("pid", cfg_q, 0.5, pid_gains)
+    gq, g0 = pid_grad(sp_q), pid_grad(sp_exact)
     assert np.all(np.abs(g0) > 1e-3), g0
     np.testing.assert_allclose(gq, g0, rtol=1e-2)
     assert np.max(np.abs(gq - g0)) > 0
