@@ -392,27 +392,29 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default, loop_cfg):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.slow  # two vmapped closed loops of its own per controller
+@pytest.mark.slow  # a closed loop of its own per controller (and PID's and ANC's rollout() loop)
 @pytest.mark.parametrize("controller", ["anfc", "anc", "pid"])
-def test_zero_shaft_damping_is_bitwise_the_program_without_it(default, controller):
+def test_zero_shaft_damping_is_bitwise_the_program_without_it(default, loop_cfg, controller):
     """c_s = 0 in plant and model: rollout() compiles neither damping term (the program before c_s
     existed), and a plant with its damping term and c_s = 0 (what traced plants get) gives the
-    same bits, on both paper cases in one vmapped batch. The law's terms with a model c_s = 0 are
-    not bitwise (the compiler contracts u's other terms differently): they are static structure."""
-    from anfc_jax.sim.rollout import make_rollout, narrow
+    same bits, on both paper cases. The law's terms with a model c_s = 0 are not bitwise (the
+    compiler contracts u's other terms differently): they are static structure. The runs are
+    rollout()'s over LOOP_HORIZON (for ANFC the closed-loop tests' program), one program per
+    structure for both cases (a vmapped batch of the two compiled twice as long)."""
+    from anfc_jax.sim.rollout import make_rollout, narrow, trim_reference
 
-    refs = references.stack([references.paper_case("case1", default.ramp),
-                             references.paper_case("case2", default.ramp)])
+    cases = [references.paper_case(c, default.ramp) for c in ("case1", "case2")]
     P = default.params(controller)
-    cfg = narrow(default.sim.replace(horizon=0.3), default.plant, refs, P)
+    cfg = narrow(loop_cfg, default.plant, references.stack(cases), P)
     assert not cfg.plant_structure.shaft_damping and (controller == "pid") == cfg.model_damping
-    run = lambda c: jax.vmap(make_rollout(controller, c), in_axes=(None, None, 0, None, None, None))(  # noqa: E731
-        P, default.plant, refs, default.spec, jnp.zeros(4), None)
-    a = run(cfg)
-    b = run(cfg.replace(plant_structure=cfg.plant_structure._replace(shaft_damping=True)))
-    assert float(np.max(np.asarray(a.metrics["max_abs_e1"]))) > 1e-3  # the loops really ran
-    for x, y in zip(jax.tree_util.tree_leaves((a.record, a.metrics)), jax.tree_util.tree_leaves((b.record, b.metrics))):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    damped = make_rollout(controller, cfg.replace(plant_structure=cfg.plant_structure._replace(shaft_damping=True)))
+    for ref in cases:
+        a = rollout(controller, P, default.plant, ref, default.spec, loop_cfg)
+        assert narrow(loop_cfg, default.plant, ref, P) == cfg  # a is the program without the damping terms
+        b = damped(P, default.plant, trim_reference(ref), default.spec, jnp.zeros(4), None)
+        assert float(a.metrics["max_abs_e1"]) > 1e-3  # the loop really ran
+        for x, y in zip(jax.tree_util.tree_leaves((a.record, a.metrics)), jax.tree_util.tree_leaves((b.record, b.metrics))):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_model_damping_is_narrowed_only_where_every_model_c_s_is_zero(default):
