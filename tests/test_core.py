@@ -259,7 +259,8 @@ def test_vmap_equals_loop(default, loop_cfg):
     n = cfg.n_steps
     P = default.params("anfc")
     scales = np.linspace(0.6, 1.5, 8)
-    plants = [default.plant._replace(J_l=0.2 * s, k=1000.0 / s) for s in scales]
+    # Python floats like default.plant's (NumPy scalars would be traced as other types: a compilation)
+    plants = [default.plant._replace(J_l=float(0.2 * s), k=float(1000.0 / s)) for s in scales]
     params = [P._replace(k=P.k * s) for s in scales]
     stack = lambda xs: jax.tree_util.tree_map(lambda *a: np.stack(a), *xs)  # noqa: E731
     ref = references.paper_case("case1", default.ramp)
