@@ -250,22 +250,29 @@ def test_jit_equals_no_jit(default, loop_cfg):
     np.testing.assert_allclose(np.asarray(a.record.x)[:20], np.asarray(b.record.x), rtol=1e-12, atol=1e-14)
 
 
-def test_vmap_equals_loop(default):
+def test_vmap_equals_loop(default, loop_cfg):
     # 0.5 s: the batched and the single-run programs round differently, and the loop amplifies
-    # that beyond 1e-11 within 1 s (measured at 1.02 s over LOOP_HORIZON)
+    # that beyond 1e-11 within 1 s (measured at 1.02 s over LOOP_HORIZON). The single runs are the
+    # closed-loop tests' program over LOOP_HORIZON (no compilation of their own), compared over
+    # the batch's 0.5 s: their first n samples are the same arithmetic as a 0.5 s run
     cfg = default.sim.replace(horizon=0.5)
+    n = cfg.n_steps
     P = default.params("anfc")
     scales = np.linspace(0.6, 1.5, 8)
-    plants = [default.plant._replace(J_l=0.2 * s, k=1000.0 / s) for s in scales]
+    # Python floats like default.plant's (NumPy scalars would be traced as other types: a compilation)
+    plants = [default.plant._replace(J_l=float(0.2 * s), k=float(1000.0 / s)) for s in scales]
     params = [P._replace(k=P.k * s) for s in scales]
     stack = lambda xs: jax.tree_util.tree_map(lambda *a: np.stack(a), *xs)  # noqa: E731
     ref = references.paper_case("case1", default.ramp)
     f = jax.jit(jax.vmap(lambda q, pl: rollout("anfc", q, pl, ref, default.spec, cfg, jit=False)))
     batched = f(stack(params), stack(plants))
     for i in range(8):
-        one = rollout("anfc", params[i], plants[i], ref, default.spec, cfg)
-        np.testing.assert_allclose(np.asarray(batched.record.x[i]), np.asarray(one.record.x), rtol=1e-11, atol=1e-13)
-        assert float(batched.metrics["max_abs_e1"][i]) == pytest.approx(float(one.metrics["max_abs_e1"]), rel=1e-11)
+        one = rollout("anfc", params[i], plants[i], ref, default.spec, loop_cfg)
+        np.testing.assert_allclose(np.asarray(batched.record.x[i]), np.asarray(one.record.x)[:n], rtol=1e-11,
+                                   atol=1e-13)
+        # the single run's max|e1| over those n samples (what its own 0.5 s metric would be)
+        one_max = float(np.max(np.abs(np.asarray(one.record.e)[:n, 0])))
+        assert float(batched.metrics["max_abs_e1"][i]) == pytest.approx(one_max, rel=1e-11)
     assert np.ptp(np.asarray(batched.metrics["max_abs_e1"])) > 0  # the sets really differ
 
 
@@ -285,8 +292,11 @@ def test_gradients_match_finite_differences(default):
         return 1e4 * jnp.mean(r.record.e[:, 0] ** 2) + 1e-3 * jnp.mean(r.record.u ** 2)
 
     th = jnp.zeros(12)
-    g = np.asarray(jax.jit(jax.grad(loss))(th))
-    lf = jax.jit(loss)
+    # one compiled program: the loss values of the finite differences are the primal outputs of the
+    # gradient's program (the same forward arithmetic), so no separate forward loop is compiled
+    vg = jax.jit(jax.value_and_grad(loss))
+    g = np.asarray(vg(th)[1])
+    lf = lambda t: vg(t)[0]  # noqa: E731
     eps = 1e-6
     fd = np.array([(lf(th.at[i].add(eps)) - lf(th.at[i].add(-eps))) / (2 * eps) for i in range(12)])
     assert np.all(np.abs(g) > 1e-5)  # every gain, λ and φ∞ really moves the loss
@@ -383,27 +393,29 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default, loop_cfg):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.slow  # two vmapped closed loops of its own per controller
+@pytest.mark.slow  # a closed loop of its own per controller (and PID's and ANC's rollout() loop)
 @pytest.mark.parametrize("controller", ["anfc", "anc", "pid"])
-def test_zero_shaft_damping_is_bitwise_the_program_without_it(default, controller):
+def test_zero_shaft_damping_is_bitwise_the_program_without_it(default, loop_cfg, controller):
     """c_s = 0 in plant and model: rollout() compiles neither damping term (the program before c_s
     existed), and a plant with its damping term and c_s = 0 (what traced plants get) gives the
-    same bits, on both paper cases in one vmapped batch. The law's terms with a model c_s = 0 are
-    not bitwise (the compiler contracts u's other terms differently): they are static structure."""
-    from anfc_jax.sim.rollout import make_rollout, narrow
+    same bits, on both paper cases. The law's terms with a model c_s = 0 are not bitwise (the
+    compiler contracts u's other terms differently): they are static structure. The runs are
+    rollout()'s over LOOP_HORIZON (for ANFC the closed-loop tests' program), one program per
+    structure for both cases (a vmapped batch of the two compiled twice as long)."""
+    from anfc_jax.sim.rollout import make_rollout, narrow, trim_reference
 
-    refs = references.stack([references.paper_case("case1", default.ramp),
-                             references.paper_case("case2", default.ramp)])
+    cases = [references.paper_case(c, default.ramp) for c in ("case1", "case2")]
     P = default.params(controller)
-    cfg = narrow(default.sim.replace(horizon=0.3), default.plant, refs, P)
+    cfg = narrow(loop_cfg, default.plant, references.stack(cases), P)
     assert not cfg.plant_structure.shaft_damping and (controller == "pid") == cfg.model_damping
-    run = lambda c: jax.vmap(make_rollout(controller, c), in_axes=(None, None, 0, None, None, None))(  # noqa: E731
-        P, default.plant, refs, default.spec, jnp.zeros(4), None)
-    a = run(cfg)
-    b = run(cfg.replace(plant_structure=cfg.plant_structure._replace(shaft_damping=True)))
-    assert float(np.max(np.asarray(a.metrics["max_abs_e1"]))) > 1e-3  # the loops really ran
-    for x, y in zip(jax.tree_util.tree_leaves((a.record, a.metrics)), jax.tree_util.tree_leaves((b.record, b.metrics))):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    damped = make_rollout(controller, cfg.replace(plant_structure=cfg.plant_structure._replace(shaft_damping=True)))
+    for ref in cases:
+        a = rollout(controller, P, default.plant, ref, default.spec, loop_cfg)
+        assert narrow(loop_cfg, default.plant, ref, P) == cfg  # a is the program without the damping terms
+        b = damped(P, default.plant, trim_reference(ref), default.spec, jnp.zeros(4), None)
+        assert float(a.metrics["max_abs_e1"]) > 1e-3  # the loop really ran
+        for x, y in zip(jax.tree_util.tree_leaves((a.record, a.metrics)), jax.tree_util.tree_leaves((b.record, b.metrics))):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_model_damping_is_narrowed_only_where_every_model_c_s_is_zero(default):
