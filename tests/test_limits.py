@@ -400,7 +400,7 @@ def test_compare_demand_end_to_end(tmp_path):
 
     out = tmp_path / "c"
     assert main(["compare", "--n", "4", "--demand", "1.5,3", "--families", "p2p,sine", "--plants", "nominal",
-                 "--horizon", "3", "--out", str(out), "--no-progress", "--worst", "1"]) == 0
+                 "--horizon", "3", "--out", str(out), "--no-progress", "--worst", "0"]) == 0
     rows = storage.read_csv(str(out / "runs.csv"))
     assert len(rows) == 3 * 4 * 2
     assert {r["demand"] for r in rows} == {1.5, 3.0}
@@ -410,5 +410,7 @@ def test_compare_demand_end_to_end(tmp_path):
     assert d["1.5"]["anfc"]["runs"] == 4
     assert "Torque demand" in (out / "summary.md").read_text()
     assert os.path.getsize(out / "demand_e1.png") > 1000
+    # --worst 0: the other figures, no worst-run figure (it crashed in plt.subplots(0, k) before)
+    assert os.path.getsize(out / "cdf_max_e1.png") > 1000 and not (out / "worst_trajectories.png").exists()
     cfg = json.loads((out / "config.json").read_text())["config"]
     assert cfg["demand"] == [1.5, 3.0] and cfg["sims"]["anfc"]["div_error"] == float("inf")  # the default there

@@ -76,7 +76,7 @@ def register(subparsers) -> None:
     c.add_argument("--horizon", type=float, default=None, help="s (default: the ANFC preset's, 20 s)")
     c.add_argument("--transient", type=float, default=None, help="s, start of the *_after metrics")
     c.add_argument("--ramp", type=float, default=None, help="s, reference ramp-in (default: preset's; 0 = raw)")
-    c.add_argument("--worst", type=int, default=3, help="worst runs per controller to plot (default 3)")
+    c.add_argument("--worst", type=int, default=3, help="worst runs per controller to plot (default 3; 0: no worst-run figure)")
     c.add_argument("--demand", type=_demands, default=(), metavar="D[,D...]",
                    help="torque demands: scale each reference so that its rigid-body demand u_req is D·u_max, "
                         "once per D (N cases per D); adds the over-limit metrics, demand.json and demand_e1.png")

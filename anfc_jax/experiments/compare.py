@@ -376,7 +376,8 @@ def write_outputs(r: Resolved, rows: Sequence[dict], out: str, worst_k: int = 3,
         figures.cdf_figure(rows, CONTROLLERS, float(r.spec.phiinf[0]), float(r.spec.phi0[0]),
                            os.path.join(out, "cdf_max_e1.png"), transient=r.sims["anfc"].transient)
         figures.violation_figure(by_family, by_plant, os.path.join(out, "violation_rate.png"))
-        figures.worst_figure(_worst_traces(r, rows, worst_k), os.path.join(out, "worst_trajectories.png"))
+        if worst_k > 0:  # --worst 0: no worst-run figure (and no re-simulation for it)
+            figures.worst_figure(_worst_traces(r, rows, worst_k), os.path.join(out, "worst_trajectories.png"))
         if demand is not None:
             figures.demand_figure(demand, CONTROLLERS, os.path.join(out, "demand_e1.png"), float(r.spec.phiinf[0]))
     return summary
