@@ -198,23 +198,61 @@ def _linear_plant(pre):
     return pre.plant._replace(alpha=0.0, Fc_m=0.0, Fc_l=0.0, Fs_m=0.0, Fs_l=0.0)
 
 
-def _decay(pre, p: PIDParams, horizon=3.0):
-    """(max|θl|, diverged, saturated share) over the last 0.5 s of a rollout from a 0.01 rad offset of
-    both shafts, zero reference, the preset's sensor, on the linear nominal plant: the simulator's own
-    verdict on the loop (an unstable loop ends diverged or in a limit cycle at the torque limit)."""
-    cfg = pre.sim.replace(horizon=horizon, record=True)
-    ref = references.make_ref()
-    sens = None if cfg.sensor.ideal else pre.sensor_params()
-    res = rollout.rollout("pid", p, _linear_plant(pre), ref, pre.spec, cfg, x0=np.array([0.01, 0.0, 0.01, 0.0]),
-                          sensor=sens)
-    x = np.asarray(res.record.x)
+def _decays(cases, horizon=3.0):
+    """For each (preset name, PID gains): (max|θl|, diverged, saturated share) over the last 0.5 s of
+    a rollout from a 0.01 rad offset of both shafts, zero reference, the preset's sensor, on the
+    linear nominal plant: the simulator's own verdict on the loop (an unstable loop ends diverged or
+    in a limit cycle at the torque limit). Cases of one [sim] and sensor run as one batch (plant,
+    gains and sensor per run): one compiled program."""
+    pres = [presets.get(n) for n, _ in cases]
+    cfgs = {pre.sim.replace(horizon=horizon, record=True) for pre in pres}
+    assert len(cfgs) == 1, cfgs
+    cfg = cfgs.pop()
+    sens = None if cfg.sensor.ideal else trees.stack([pre.sensor_params() for pre in pres])
+    assert sens is None or len({pre.sensor for pre in pres}) == 1
+    res = rollout.batch_rollout("pid", cfg, trees.stack([p for _, p in cases]),
+                                trees.stack([_linear_plant(pre) for pre in pres]), references.make_ref(),
+                                trees.stack([pre.spec for pre in pres]), x0=np.array([0.01, 0.0, 0.01, 0.0]),
+                                axes=(0, 0, None, 0, 0 if sens is not None else None), sensor=sens)
+    xs, us, divs = np.asarray(res.record.x), np.asarray(res.record.u_cmd), np.asarray(res.diverged)
+    assert xs.shape[0] == us.shape[0] == divs.shape[0] == len(cases)
     n = int(0.5 / cfg.h)
-    sat = float(np.mean(np.abs(np.asarray(res.record.u_cmd)[-n:]) >= pre.plant.u_max))
-    return (float(np.max(np.abs(x[-n:, 0]))) if np.all(np.isfinite(x)) else math.inf), bool(res.diverged), sat
+    out = []
+    for pre, x, u, div in zip(pres, xs, us, divs):
+        sat = float(np.mean(np.abs(u[-n:]) >= pre.plant.u_max))
+        out.append(((float(np.max(np.abs(x[-n:, 0]))) if np.all(np.isfinite(x)) else math.inf), bool(div), sat))
+    return out
+
+
+# the PID loops the simulator checks, by [sim] and sensor (one batch each): (preset, ω of a
+# too-fast rigid-body PID, or None for the start)
+DECAY_GROUPS = ((("default", None), ("soft", None), ("default", 45.0), ("soft", 20.0)),
+                (("light", None), ("heavy", None)), (("realistic", None),))
+
+
+def _pid_of(name, omega):
+    pre = presets.get(name)
+    return starts.pid_start(pre)[0] if omega is None else starts.pid_gains(starts.servo_of(pre), omega)
+
+
+@pytest.fixture(scope="module")
+def decay():
+    """(name, ω or None) -> (the PID gains, _decays' verdict on them), one group at a time."""
+    done = {}
+
+    def get(name, omega=None):
+        if (name, omega) not in done:
+            group = next(g for g in DECAY_GROUPS if (name, omega) in g)
+            cases = [(n, _pid_of(n, w)) for n, w in group]
+            for key, (_, p), v in zip(group, cases, _decays([(n, p) for n, p in cases])):
+                done[key] = (p, v)
+        return done[(name, omega)]
+
+    return get
 
 
 @pytest.mark.parametrize("name", SERVOS)
-def test_pid_start_is_stable_with_margin_checked_independently(name):
+def test_pid_start_is_stable_with_margin_checked_independently(name, decay):
     pre = presets.get(name)
     p, info = starts.pid_start(pre)
     m = info["margins"]
@@ -224,13 +262,14 @@ def test_pid_start_is_stable_with_margin_checked_independently(name):
     rho = float(np.max(np.abs(np.linalg.eigvals(_closed_loop_matrix(sv, sens, p)))))
     assert rho < 1.0 and rho == pytest.approx(m["rho"], rel=1e-9)
     # the simulator agrees: the offset dies out (to within a few encoder counts where quantised)
-    tail, div, sat = _decay(pre, p)
+    q, (tail, div, sat) = decay(name)
+    assert _eq(q, p)
     counts = pre.sensor.encoder_counts_load
     assert not div and sat == 0.0 and tail < max(0.01 * 0.05, 10 * 2 * math.pi / counts if counts else 0.0)
 
 
 @pytest.mark.parametrize("name,omega", [("default", 45.0), ("soft", 20.0)])
-def test_too_fast_pid_is_rejected_and_does_diverge(name, omega):
+def test_too_fast_pid_is_rejected_and_does_diverge(name, omega, decay):
     """A rigid-body PID above what the two-mass loop allows (here: the non-collocated derivative
     violates SPEC §1's b_l + ρ²b_m > ρ·k_d): the check rejects it, and the simulator shows why."""
     pre = presets.get(name)
@@ -242,7 +281,8 @@ def test_too_fast_pid_is_rejected_and_does_diverge(name, omega):
     assert not chk["ok"] and not chk["stable"]
     rho = float(np.max(np.abs(np.linalg.eigvals(_closed_loop_matrix(sv, sens, p)))))
     assert rho > 1.0
-    tail, div, sat = _decay(pre, p)
+    q, (tail, div, sat) = decay(name, omega)
+    assert _eq(q, p)
     assert div or sat > 0.3 or tail > 0.01
     # and the start for the same servo is below it and passes
     _, info = starts.pid_start(pre)
@@ -273,32 +313,82 @@ def _cases(pre, n_seeds=2, horizon=4.0):
                          offset=refs.offset * s)
 
 
-def _run(pre, controller, cands, horizon=4.0):
-    refs = _cases(pre, horizon=horizon)
-    n = len(refs.offset)
-    P = len(cands)
-    rep = lambda ps: jax.tree_util.tree_map(
-        lambda *xs: np.stack([np.repeat(np.asarray(x)[None], n, 0) for x in xs]).reshape((-1,) + np.shape(xs[0])), *ps)
-    params = rep([c[1] for c in cands])
-    spec = rep([eval_spec(controller, c[1], pre.spec) for c in cands])
-    refb = jax.tree_util.tree_map(lambda x: np.tile(np.asarray(x), (P,) + (1,) * (np.ndim(x) - 1)), refs)
-    cfg = pre.sim.replace(gain_form=cands[0][2], horizon=horizon, transient=2.0, record=False)
-    sens = None if cfg.sensor.ideal else run_sensors(pre.sensor_params(), np.tile(np.arange(n), P))
-    res = rollout.batch_rollout(controller, cfg, params, pre.plant, refb, spec, axes=(0, None, 0, 0, 0), sensor=sens)
-    m = {k: np.asarray(v).reshape(P, n, *np.shape(v)[1:]) for k, v in res.metrics.items()}
-    return m["diverged"].any(axis=1), np.nanmax(np.where(m["diverged"], 1.0, m["saturated_share"]), axis=1)
+def _cat(trees_):
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *trees_)
+
+
+def _run(pres, controller, cands_of, horizon=4.0):
+    """(diverged, worst saturated share) per candidate of every servo of ``pres``: the servos' start
+    candidates × their family cases in one batch (candidate, plant, reference, funnel and sensor seed
+    per run), so that servos of one [sim] config share one compiled program. ``cands_of``: the
+    candidates per servo; returns one (div (P,), sat (P,)) pair per servo."""
+    cfgs, parts, sizes = set(), [], []
+    for pre, cands in zip(pres, cands_of):
+        refs = _cases(pre, horizon=horizon)
+        n, P = len(refs.offset), len(cands)
+        rep = lambda xs: jax.tree_util.tree_map(
+            lambda *v: np.stack([np.repeat(np.asarray(x)[None], n, 0) for x in v]).reshape((-1,) + np.shape(v[0])), *xs)
+        params = rep([c[1] for c in cands])
+        spec = rep([eval_spec(controller, c[1], pre.spec) for c in cands])
+        refb = jax.tree_util.tree_map(lambda x: np.tile(np.asarray(x), (P,) + (1,) * (np.ndim(x) - 1)), refs)
+        plant = rep([pre.plant] * P)
+        cfg = pre.sim.replace(gain_form=cands[0][2], horizon=horizon, transient=2.0, record=False)
+        sens = None if cfg.sensor.ideal else run_sensors(pre.sensor_params(), np.tile(np.arange(n), P))
+        cfgs.add(cfg)
+        parts.append((params, plant, refb, spec, sens))
+        sizes.append((P, n))
+    assert len(cfgs) == 1, cfgs  # one [sim] (h, substeps, sensor structure): one program
+    params, plant, refb, spec = (_cat([pt[i] for pt in parts]) for i in range(4))
+    sens = None if parts[0][4] is None else _cat([pt[4] for pt in parts])
+    res = rollout.batch_rollout(controller, cfgs.pop(), params, plant, refb, spec, axes=(0, 0, 0, 0, 0), sensor=sens)
+    div_all, sat_all = np.asarray(res.metrics["diverged"]), np.asarray(res.metrics["saturated_share"])
+    assert div_all.shape == (sum(P * n for P, n in sizes),)
+    out, i = [], 0
+    for P, n in sizes:
+        d = div_all[i:i + P * n].reshape(P, n)
+        s = sat_all[i:i + P * n].reshape(P, n)
+        out.append((d.any(axis=1), np.nanmax(np.where(d, 1.0, s), axis=1)))
+        i += P * n
+    return out
+
+
+# servos with the same [sim] (substeps 2 / 4): each group × sensor × controller is one program
+GROUPS = {"default": ("default", "soft"), "soft": ("default", "soft"), "light": ("light", "heavy"),
+          "heavy": ("light", "heavy")}
+
+
+def _with_sensor(name, sensor):
+    pre = presets.get(name)
+    return pre.replace(sensor=presets.get("realistic").sensor) if sensor == "realistic" else pre
+
+
+@pytest.fixture(scope="module")
+def start_runs():
+    """(name, sensor) -> {controller: (candidates, diverged, saturated share)}, computed once per
+    group of servos and sensor (a test run alone computes its own group only)."""
+    done = {}
+
+    def get(name, sensor):
+        if (name, sensor) not in done:
+            group = GROUPS[name]
+            pres = [_with_sensor(g, sensor) for g in group]
+            for c in ("anfc", "anc", "pid"):
+                cands_of = [starts.model_starts(pre, c) for pre in pres]
+                for g, cands, (div, sat) in zip(group, cands_of, _run(pres, c, cands_of)):
+                    done.setdefault((g, sensor), {})[c] = (cands, div, sat)
+        return done[(name, sensor)]
+
+    return get
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sensor", ["exact", "realistic"])
 @pytest.mark.parametrize("name", ["default", "light", "heavy", "soft"])
-def test_starts_run_without_divergence_or_saturation(name, sensor):
-    pre = presets.get(name)
-    if sensor == "realistic":
-        pre = pre.replace(sensor=presets.get("realistic").sensor)
+def test_starts_run_without_divergence_or_saturation(name, sensor, start_runs):
+    runs = start_runs(name, sensor)
     for c in ("anfc", "anc", "pid"):
-        cands = starts.model_starts(pre, c)
-        div, sat = _run(pre, c, cands)
+        cands, div, sat = runs[c]
+        assert len(div) == len(sat) == len(cands)
         best = int(np.argmin(sat + div))  # the engine's choice among the scales: here, the least saturated
         info = cands[best][3]
         if c != "pid" and not info["gap_ok"]:
