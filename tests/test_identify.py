@@ -31,12 +31,20 @@ def _recording(truth, guess, duration, seed=0):
     return rec, info
 
 
-@pytest.mark.slow
-def test_recovery_on_a_short_recording():
-    """light, realistic sensor with seeded noise, 3 s designed from a guess off by up to 1.6×."""
+@pytest.fixture(scope="module")
+def short_recording():
+    """light, realistic sensor with seeded noise, 3 s designed from a guess off by up to 1.6×:
+    (truth, guess, recording)."""
     truth = _servo("light")
     guess = _guess(truth)
     rec, _ = _recording(truth, guess, 3.0)
+    return truth, guess, rec
+
+
+@pytest.mark.slow
+def test_recovery_on_a_short_recording(short_recording):
+    """light, realistic sensor with seeded noise, 3 s designed from a guess off by up to 1.6×."""
+    truth, guess, rec = short_recording
     res, pb = fit.run(guess, rec, fit.FitOptions(progress=False))
     v, p = res.values, truth.plant
     rel = lambda a, b: abs(a / b - 1)
@@ -52,38 +60,35 @@ def test_recovery_on_a_short_recording():
         assert res.channels["heldout"]["fitted_states"][c]["rms"] <= 2 * true_ho[c]["rms"]
 
 
-def _small(use_speeds):
-    """Four segments of 30 samples of a light recording (2 s, realistic sensor) and their problem."""
-    truth = _servo("light")
-    rec, _ = _recording(truth, truth, 2.0)
-    pb = fit.prepare(truth, rec, fit.FitOptions(progress=False, segment=0.03, use_speeds=use_speeds))
-    sub = lambda a: None if a is None else a[:4]
-    est0 = None if pb.train.est0 is None else jax.tree_util.tree_map(lambda a: a[:4], pb.train.est0)
-    seg = pb.train._replace(**{k: sub(getattr(pb.train, k)) for k in ("start", "U", "Y", "V", "X0", "t0", "W")},
-                            est0=est0)
-    return pb, seg
-
-
 @pytest.fixture(scope="module")
-def small_problem():
-    """Angles only (no speed estimator in the compiled loss)."""
-    return _small(False)
-
-
-@pytest.fixture(scope="module")
-def small_problem_speeds():
-    return _small(True)
+def gradient_point(short_recording):
+    """The problem of the recovery fit (its setup and training segments: the residual programs are
+    the fit's own; speeds through the speed estimator included), a point a few % off the truth
+    (g) with seeded state corrections D, and the reverse-mode gradient of the fit loss there (one
+    compiled reverse-mode program for both gradient tests)."""
+    truth, guess, rec = short_recording
+    pb = fit.prepare(guess, rec, fit.FitOptions(progress=False))
+    seg, space = pb.train, pb.setup.space
+    assert pb.setup.speed_cfg is not None and seg.V is not None  # the speed residuals are in the loss
+    rng = np.random.default_rng(3)
+    g_true = np.append(space.theta_of([getattr(truth.plant, n) for n in space.names]), 0.0)
+    g = jnp.asarray(g_true + rng.normal(0, 0.05, space.n + 1))  # parameters a few % off the truth
+    D = jnp.asarray(rng.normal(0, 0.5, (seg.U.shape[0], 4)))
+    loss = lambda g, D: model.loss(pb.setup, g, D, seg, pb.sc, pb.sp)
+    v, (gg, gD) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(g, D)
+    return pb, seg, g, D, v, gg, gD
 
 
 @pytest.mark.slow  # compiling the reverse-mode gradient of the scanned RK4 alone takes 12-30 s here
-def test_loss_gradient_matches_finite_differences(small_problem):
-    pb, seg = small_problem
-    setup = pb.setup
-    rng = np.random.default_rng(3)
-    g = jnp.asarray(rng.normal(0, 0.05, pb.setup.space.n + 1))  # parameters a few % off the truth
-    D = jnp.asarray(rng.normal(0, 0.5, (seg.U.shape[0], 4)))
-    f = jax.jit(lambda g, D: model.loss(setup, g, D, seg, pb.sc, pb.sp))
-    gg, gD = jax.jit(jax.grad(f, argnums=(0, 1)))(g, D)
+def test_loss_gradient_matches_finite_differences(gradient_point):
+    pb, seg, g, D, v, gg, gD = gradient_point
+    ev = fit.Eval(pb)
+
+    def f(g, D):  # the fit loss, mean Huber of the normalised residuals, from the fit's residual program
+        ev.g = g
+        return jnp.mean(model.huber(ev.res(D, seg)))
+
+    np.testing.assert_allclose(float(f(g, D)), float(v), rtol=1e-12)  # f is the loss that was differentiated
     assert float(jnp.linalg.norm(gg)) > 0
     eps = 1e-6
     for i in range(g.shape[0]):
@@ -97,18 +102,17 @@ def test_loss_gradient_matches_finite_differences(small_problem):
 
 
 @pytest.mark.slow
-def test_gauss_newton_gradient_is_the_loss_gradient(small_problem_speeds):
+def test_gauss_newton_gradient_is_the_loss_gradient(gradient_point):
     """JᵀWr of the block normal equations (finite-difference columns in g, JVP columns in D) equals
     the reverse-mode gradient of Σ Huber: the LM polish and the standard errors rest on it."""
     from anfc_jax.ident import gn
 
-    pb, seg = small_problem_speeds
-    rng = np.random.default_rng(4)
-    g = jnp.asarray(rng.normal(0, 0.05, pb.setup.space.n + 1))
-    D = jnp.asarray(rng.normal(0, 0.5, (seg.U.shape[0], 4)))
+    pb, seg, g, D, _, gg, gD = gradient_point
     ne = gn.normal_equations(pb.setup, g, D, seg, pb.sc, pb.sp)
-    total = lambda g, D: jnp.sum(model.huber(model.residuals(pb.setup, g, D, seg, pb.sc, pb.sp)[0]))
-    gg, gD = jax.jit(jax.grad(total, argnums=(0, 1)))(g, D)
+    # Σ Huber = N · (the fit loss, mean Huber over the N residuals): its gradient is N times the loss's
+    N = int(ne.n_res)
+    assert N == seg.Y.size * 2  # angles and speeds of every sample of every segment
+    gg, gD = N * gg, N * gD
     np.testing.assert_allclose(np.asarray(ne.bg), np.asarray(gg), rtol=1e-4, atol=1e-6 * float(jnp.max(jnp.abs(gg))))
     np.testing.assert_allclose(np.asarray(ne.bd), np.asarray(gD), rtol=1e-6, atol=1e-9 * float(jnp.max(jnp.abs(gD))))
 
