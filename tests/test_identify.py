@@ -62,13 +62,15 @@ def test_recovery_on_a_short_recording(short_recording):
 
 @pytest.fixture(scope="module")
 def gradient_point(short_recording):
-    """The problem of the recovery fit (its setup and training segments: the residual programs are
-    the fit's own; speeds through the speed estimator included), a point a few % off the truth
-    (g) with seeded state corrections D, and the reverse-mode gradient of the fit loss there (one
-    compiled reverse-mode program for both gradient tests)."""
+    """The problem of the recovery fit on its held-out segments (its setup and segment shapes: the
+    residual and state-JVP programs are those of the fit's held-out prediction; speeds through the
+    speed estimator included; 15 segments, where the reverse-mode program of the 63 training
+    segments compiles about twice as long), a point a few % off the truth (g) with seeded state
+    corrections D, and the reverse-mode gradient of the fit loss there (one compiled reverse-mode
+    program for both gradient tests)."""
     truth, guess, rec = short_recording
     pb = fit.prepare(guess, rec, fit.FitOptions(progress=False))
-    seg, space = pb.train, pb.setup.space
+    seg, space = pb.test, pb.setup.space
     assert pb.setup.speed_cfg is not None and seg.V is not None  # the speed residuals are in the loss
     rng = np.random.default_rng(3)
     g_true = np.append(space.theta_of([getattr(truth.plant, n) for n in space.names]), 0.0)
