@@ -10,17 +10,15 @@ import time
 import numpy as np
 import pytest
 
-ARGS = ["compare", "--n", "12", "--chunk", "4", "--horizon", "0.2", "--seed", "3",
-        "--families", "sine,p2p,chirp", "--plants", "nominal,perturbed", "--no-figures", "--no-progress"]
+# test_multiprocess.py's compare with another seed: the same compiled programs (shard width 8, the
+# same families, plants and horizon), which the session's compilation cache then holds; 3 chunks
+ARGS = ["compare", "--n", "6", "--chunk", "2", "--horizon", "0.2", "--seed", "3",
+        "--families", "sine,p2p", "--plants", "nominal,perturbed", "--no-figures", "--no-progress"]
 
 
 @pytest.fixture(scope="module")
 def env(subprocess_env):
     return subprocess_env
-
-
-def _cli(args, env, **kw):
-    return [sys.executable, "-m", "anfc_jax.cli", *args]
 
 
 # `anfc` with a sleep after each chunk is written, so that a kill lands between chunks
@@ -38,12 +36,11 @@ sys.exit(cli.main(sys.argv[1:]))
 
 
 @pytest.mark.slow
-def test_sigkill_then_resume_gives_identical_rows(tmp_path, env):
-    full = str(tmp_path / "full")
-    r = subprocess.run(_cli(ARGS + ["--out", full], env), env=env, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    reference = open(os.path.join(full, "runs.csv")).read()
-    assert reference.count("\n") == 1 + 3 * 12
+def test_sigkill_then_resume_gives_identical_rows(tmp_path, env, capsys):
+    """A real `anfc compare` process SIGKILLed after its first chunk, resumed with --resume (in
+    this process, as the uninterrupted reference run: it loads the killed process's programs
+    from the session's compilation cache, and the resume reuses the reference's)."""
+    from anfc_jax import cli
 
     part = str(tmp_path / "killed")
     proc = subprocess.Popen([sys.executable, "-c", PAUSED_CLI, *ARGS, "--out", part], env=env,
@@ -61,51 +58,65 @@ def test_sigkill_then_resume_gives_identical_rows(tmp_path, env):
     assert not os.path.exists(os.path.join(part, "runs.csv"))
     # what a kill during the write of chunk 1 would leave behind: a partial temporary file
     with open(os.path.join(part, "parts", "chunk_000001.csv.tmp4242"), "w") as fh:
-        fh.write("controller,case\nanfc,4\n")
+        fh.write("controller,case\nanfc,2\n")
 
-    r = subprocess.run(_cli(ARGS + ["--out", part, "--resume"], env), env=env, capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert "resuming: 1 of 3 chunks already done" in r.stderr
+    full = str(tmp_path / "full")
+    assert cli.main(ARGS + ["--out", full]) == 0
+    reference = open(os.path.join(full, "runs.csv")).read()
+    assert reference.count("\n") == 1 + 3 * 6
+
+    capsys.readouterr()
+    assert cli.main(ARGS + ["--out", part, "--resume"]) == 0
+    assert "resuming: 1 of 3 chunks already done" in capsys.readouterr().err
     assert open(os.path.join(part, "runs.csv")).read() == reference
     assert sorted(os.listdir(os.path.join(part, "parts"))) == [f"chunk_{c:06d}.csv" for c in range(3)]
 
 
-SHARD_SCRIPT = r"""
-import json, sys
-import jax
-jax.config.update("jax_enable_x64", True)
-import numpy as np
-from anfc_jax.config import presets
-from anfc_jax.experiments import batch, engine, families, plant_draws
-assert len(jax.devices()) == int(sys.argv[1]), jax.devices()
-p = presets.load("default")
-cfg = p.sim.replace(horizon=0.3, transient=0.1, record=False)
-idx = np.arange(5)  # odd: padded to a multiple of the device count
-refs, _ = families.generate(idx, families.FAMILIES, 1, 0.3, 1.0)
-plants, _ = plant_draws.generate(idx, plant_draws.PLANT_KINDS, p.plant, 20.0, 1, 0.3, 5)
-out = {}
-ran = []  # (device id, shards) of every per-device dispatch
-run_shards = engine._run_shards
-engine._run_shards = lambda fn, d, shards, shared: ran.append((d.id, len(shards))) or run_shards(fn, d, shards, shared)
-for ctl in ("anfc",):
-    # shard width 8 over 5 runs padded to 16: two shards, one per device on two devices
-    m = batch.evaluate(ctl, cfg, batch.tile(p.params(ctl), 5), plant_draws.stack(plants), refs, p.spec, pad_to=16, shard=8)
-    out[ctl] = {k: np.asarray(v, float).tolist() for k, v in m.items()}
-out["ran"] = sorted(ran)
-print(json.dumps(out))
-"""
+def shard_run(n_dev: int) -> dict:
+    """Metrics of five ANFC runs in two shards of 8 on this process's ``n_dev`` devices, and the
+    (device id, shards) of every per-device dispatch (one device: in this process; two: in
+    SHARD_SCRIPT's subprocess)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from anfc_jax.config import presets
+    from anfc_jax.experiments import batch, engine, families, plant_draws
+
+    assert len(jax.devices()) == n_dev, jax.devices()
+    p = presets.load("default")
+    cfg = p.sim.replace(horizon=0.3, transient=0.1, record=False)
+    idx = np.arange(5)  # odd: padded to a multiple of the device count
+    refs, _ = families.generate(idx, families.FAMILIES, 1, 0.3, 1.0)
+    plants, _ = plant_draws.generate(idx, plant_draws.PLANT_KINDS, p.plant, 20.0, 1, 0.3, 5)
+    out = {}
+    ran = []  # (device id, shards) of every per-device dispatch
+    run_shards = engine._run_shards
+    engine._run_shards = lambda fn, d, shards, shared: ran.append((d.id, len(shards))) or run_shards(fn, d, shards,
+                                                                                                       shared)
+    try:
+        for ctl in ("anfc",):
+            # shard width 8 over 5 runs padded to 16: two shards, one per device on two devices
+            m = batch.evaluate(ctl, cfg, batch.tile(p.params(ctl), 5), plant_draws.stack(plants), refs, p.spec,
+                               pad_to=16, shard=8)
+            out[ctl] = {k: np.asarray(v, float).tolist() for k, v in m.items()}
+    finally:
+        engine._run_shards = run_shards
+    out["ran"] = sorted([list(r) for r in ran])
+    return out
+
+
+SHARD_SCRIPT = (f"import json, sys; sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r}); "
+                "from test_compare_batch import shard_run; print(json.dumps(shard_run(int(sys.argv[1]))))")
 
 
 @pytest.mark.slow
 def test_two_virtual_devices_match_one(env):
     res = {}
-    for n in (1, 2):
-        e = dict(env, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        r = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(n)], env=e, capture_output=True,
-                           text=True, timeout=300)
-        assert r.returncode == 0, r.stderr
-        res[n] = json.loads(r.stdout.strip().splitlines()[-1])
+    e = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    r = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, "2"], env=e, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res[2] = json.loads(r.stdout.strip().splitlines()[-1])
+    res[1] = json.loads(json.dumps(shard_run(1)))  # this process: one CPU device (tests/conftest.py)
     assert res[1]["ran"] == [[0, 2]] and res[2]["ran"] == [[0, 1], [1, 1]]
     for ctl in ("anfc",):
         for k, v in res[1][ctl].items():
