@@ -43,8 +43,34 @@ def two_process_rows(env, tmp_path_factory):
     return open(os.path.join(two, "runs.csv")).read(), outs[0][1]
 
 
+def _cli_count() -> int:
+    """A --cpu-devices count other than the default (auto: one device per core), so that an ignored
+    option fails; 1 or 2: the device counts of the one-process runs below, not a third."""
+    from anfc_jax import distributed as d
+
+    return 1 if d.cpu_device_count("auto") != 1 else 2
+
+
+@pytest.fixture(scope="module")
+def one_process_runs(env, tmp_path_factory):
+    """{n: (exit status, stderr, runs.csv)} of ARGS in one process of n = 1 and 2 CPU devices, side by
+    side: the _cli_count() one split by --cpu-devices (no count in XLA_FLAGS), the other by XLA_FLAGS."""
+    base, opt, procs = tmp_path_factory.mktemp("one"), _cli_count(), {}
+    for n in (1, 2):
+        extra, flags = (["--cpu-devices", str(n)], "") if n == opt else ([], f"--xla_force_host_platform_device_count={n}")
+        procs[n] = subprocess.Popen([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", str(base / f"one{n}"),
+                                     *extra], env=dict(env, XLA_FLAGS=flags), stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+    runs = {}
+    for n, p in procs.items():
+        _, err = p.communicate(timeout=300)
+        csv = base / f"one{n}" / "runs.csv"
+        runs[n] = (p.returncode, err, csv.read_text() if csv.exists() else None)
+    return runs
+
+
 @pytest.mark.slow
-def test_two_process_compare_equals_one_process(tmp_path, env, two_process_rows):
+def test_two_process_compare_equals_one_process(two_process_rows, one_process_runs):
     """Byte-identical runs.csv: two processes of one CPU device each, one process with two
     (virtual) devices and one process with one device (fixed-width shards, one program per
     device: the device count does not change a bit)."""
@@ -52,13 +78,10 @@ def test_two_process_compare_equals_one_process(tmp_path, env, two_process_rows)
     assert "2 process(es)" in log
     assert rows.count("\n") == 1 + 3 * 6
     for n in (2, 1):
-        one = str(tmp_path / f"one{n}")
-        env1 = dict(env, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", one], env=env1, capture_output=True,
-                           text=True, timeout=300)
-        assert r.returncode == 0, r.stderr
-        assert f"{n} × cpu device(s), 1 process(es)" in r.stderr, r.stderr[-500:]
-        assert rows == open(os.path.join(one, "runs.csv")).read(), n
+        rc, err, one = one_process_runs[n]
+        assert rc == 0, err
+        assert f"{n} × cpu device(s), 1 process(es)" in err, err[-500:]
+        assert rows == one, n
 
 
 def test_bad_process_arguments_exit_2(tmp_path, capsys):
@@ -76,7 +99,7 @@ def test_bad_process_arguments_exit_2(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env):
+def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env, one_process_runs):
     """--cpu-devices N splits a CPU host into N JAX devices (the compare runs on them and says
     so); a device count in XLA_FLAGS wins; 0 or a word is refused with one line and exit 2."""
     from anfc_jax import cli
@@ -88,36 +111,56 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env)
         assert "--cpu-devices" in err[-1] and "integer >= 1 or 'auto'" in err[-1], err
     code = ("import sys, jax; from anfc_jax import distributed as d; d.set_cpu_devices(sys.argv[1]); "
             "print(len(jax.devices()), d.cpu_device_count('auto'))")
-    for value, flags, want in (("3", "", 3), ("auto", "", None), ("3", "--xla_force_host_platform_device_count=2", 2)):
-        r = subprocess.run([sys.executable, "-c", code, value], env=dict(env, XLA_FLAGS=flags), capture_output=True,
-                           text=True, timeout=120)
-        n, auto = map(int, r.stdout.split())
-        assert n == (auto if want is None else want), (value, flags, r.stdout, r.stderr[-500:])
+    cases = (("3", "", 3), ("auto", "", None), ("3", "--xla_force_host_platform_device_count=2", 2))
+    procs = [subprocess.Popen([sys.executable, "-c", code, value], env=dict(env, XLA_FLAGS=flags),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for value, flags, _ in cases]
+    for (value, flags, want), p in zip(cases, procs):  # fresh processes side by side (a started backend stays)
+        out, err = p.communicate(timeout=120)
+        n, auto = map(int, out.split())
+        assert n == (auto if want is None else want), (value, flags, out, err[-500:])
     # the defaults: compare and sweep one device per core, anfc-tune and study one, and one per
     # process of a multi-process run (checked on the parsed options, before any backend starts)
-    code = ("import sys; from anfc_jax import distributed as d; from anfc_jax.cli.main import build_parser; "
-            "from tuning.cli import build_parser as tune; a = build_parser().parse_args(sys.argv[1:]); "
-            "t = tune().parse_args(['--out', 'x']); "
-            "print(d.cpu_devices(a), d.cpu_devices(a, several=True), d.cpu_devices(t))")
+    from anfc_jax import distributed as d
+    from anfc_jax.cli.main import build_parser
+    from tuning.cli import build_parser as tune
+
+    t = tune().parse_args(["--out", "x"])
     for cmd in ("compare", "sweep"):
         argv = [cmd, "--out", "x"] + (["--config", "c.toml"] if cmd == "sweep" else [])
-        r = subprocess.run([sys.executable, "-c", code, *argv], env=env, capture_output=True, text=True, timeout=120)
-        assert r.stdout.split() == ["auto", "1", "1"], (cmd, r.stdout, r.stderr[-1000:])
-    # a count other than the default (auto: one device per core), so that an ignored option fails; 1 or 2:
-    # the programs of test_two_process_compare_equals_one_process's runs (the session's compilation
-    # cache has them), not three more per controller
-    from anfc_jax import distributed as d
-
-    n = 1 if d.cpu_device_count("auto") != 1 else 2
-    r = subprocess.run([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", str(tmp_path / "n"),
-                        "--cpu-devices", str(n)], env=dict(env, XLA_FLAGS=""), capture_output=True, text=True,
-                       timeout=300)
-    assert r.returncode == 0 and f"{n} × cpu device(s)" in r.stderr, r.stderr[-1000:]
+        a = build_parser().parse_args(argv)
+        assert [d.cpu_devices(a), d.cpu_devices(a, several=True), d.cpu_devices(t)] == ["auto", 1, 1], cmd
+    # the compare of one_process_runs split by --cpu-devices (a count other than the default) runs
+    # on that many devices
+    n = _cli_count()
+    rc, err, _ = one_process_runs[n]
+    assert rc == 0 and f"{n} × cpu device(s)" in err, err[-1000:]
 
 
 # The data-parallel tuning step on PID's job: the batch sharding and the collectives are the same for
 # every controller (tuning/problem.py shard_batch), and PID's gradient compiles in seconds where
-# ANFC's takes ~25 s (three processes compile it here: one device, two devices, two processes).
+# ANFC's takes ~25 s (compiled three times here: one device in this process, two devices in a
+# subprocess, two processes).
+GRAD_JOB = r"""
+def grad_job(n_dev):
+    import jax
+    import numpy as np
+    from tuning import config, problem
+    from tuning.engine import Engine
+    assert jax.device_count() == n_dev, jax.devices()
+    c = config.TuneConfig(preset="default", controller="pid", horizon=0.2, batch=4, init="start", val_n=1,
+                          val_horizon=0.2)
+    s = config.validate(c)
+    pre = s.preset
+    eng = Engine(pre, s.settings, log=lambda *_: None, progress=False)
+    base = pre.params("pid")
+    obj = eng.objective(base, pre.sim.gain_form, validation=False)
+    cases = eng.train_batch(0)
+    u = s.space.encode(base)
+    (L, _), g = obj.value_and_grad(u, cases)
+    amp = problem.shard_batch(cases).refs.amp
+    return {"loss": float(L), "grad": np.asarray(g).tolist(),
+            "sharded": len(amp.sharding.device_set) if hasattr(amp, "sharding") else 1}
+"""
 GRAD_SCRIPT = r"""
 import json, sys
 import jax
@@ -125,33 +168,18 @@ jax.config.update("jax_enable_x64", True)
 if len(sys.argv) > 2:  # two processes: process id, port
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(f"127.0.0.1:{sys.argv[3]}", num_processes=2, process_id=int(sys.argv[2]))
-import numpy as np
-from tuning import config, problem
-from tuning.engine import Engine
-assert jax.device_count() == int(sys.argv[1]), jax.devices()
-c = config.TuneConfig(preset="default", controller="pid", horizon=0.2, batch=4, init="start", val_n=1,
-                      val_horizon=0.2)
-s = config.validate(c)
-pre = s.preset
-eng = Engine(pre, s.settings, log=lambda *_: None, progress=False)
-base = pre.params("pid")
-obj = eng.objective(base, pre.sim.gain_form, validation=False)
-cases = eng.train_batch(0)
-u = s.space.encode(base)
-(L, _), g = obj.value_and_grad(u, cases)
-amp = problem.shard_batch(cases).refs.amp
-print(json.dumps({"loss": float(L), "grad": np.asarray(g).tolist(),
-                  "sharded": len(amp.sharding.device_set) if hasattr(amp, "sharding") else 1}))
+""" + GRAD_JOB + r"""
+print(json.dumps(grad_job(int(sys.argv[1]))))
 """
 
 
 @pytest.fixture(scope="module")
-def one_device_gradient(env):
-    """Loss and gradient of GRAD_SCRIPT's job on one device (what the two tests below compare with)."""
-    e = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=1")
-    r = subprocess.run([sys.executable, "-c", GRAD_SCRIPT, "1"], env=e, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    return json.loads(r.stdout.strip().splitlines()[-1])
+def one_device_gradient():
+    """Loss and gradient of GRAD_JOB on one device (what the two tests below compare with): in this
+    process, whose backend has one CPU device (tests/conftest.py)."""
+    ns = {}
+    exec(GRAD_JOB, ns)
+    return json.loads(json.dumps(ns["grad_job"](1)))
 
 
 @pytest.mark.slow
