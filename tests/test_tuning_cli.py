@@ -152,7 +152,7 @@ def test_resume_after_sigkill_is_bit_identical(ref_run, tmp_path, subprocess_env
         while not os.path.exists(marker):
             assert proc.poll() is None, proc.stdout.read().decode()
             assert time.monotonic() < t_end, "the run never reached its second checkpoint"
-            time.sleep(0.2)
+            time.sleep(0.05)
         proc.send_signal(signal.SIGKILL)
         assert proc.wait(60) == -signal.SIGKILL
     finally:
