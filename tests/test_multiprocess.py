@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 # one compare for every test of the module (3 chunks: a kill after the first one leaves work to
-# resume), so its compiled programs are shared through the session's compilation cache
+# resume), so its compiled programs are shared through the session's compilation cache (with
+# test_compare_batch.py's too: the same compare with another seed)
 ARGS = ["compare", "--n", "6", "--chunk", "2", "--horizon", "0.2", "--seed", "2", "--families", "sine,p2p",
         "--plants", "nominal,perturbed", "--no-figures", "--no-progress"]
 
