@@ -37,18 +37,31 @@ jax.devices()  # start the backend with one CPU device: a CLI called in-process 
 LOOP_HORIZON = 3.0  # s: the closed-loop tests' horizon (the default transient, 2 s, lies inside it)
 
 # The files that take longest in the full suite, longest first (per-file sums of --durations on
-# the 2-core machine). With --dist loadfile a worker runs a whole file, so the long files start
-# first and the many short ones fill in after them; pyproject's addopts has
+# the 2-core machine). With --dist loadgroup a worker runs a whole file (its group, below), so the
+# long files start first and the many short ones fill in after them; pyproject's addopts has
 # --no-loadscope-reorder (xdist would otherwise order the files by their number of tests and
-# start the long, few-test files last). Other files keep their order, after these.
-LONGEST_FIRST = ("test_multiprocess.py", "test_tuning_objective.py", "test_study.py", "test_tuning_starts.py",
-                 "test_core.py", "test_tuning_cli.py", "test_benchmarks.py", "test_compare.py", "test_sensor.py",
-                 "test_tuning_engine.py")
+# start the long, few-test files last). Other files keep their order, after these. test_study comes
+# a few files after test_tuning_objective, whose gradient jobs are the study's (--quick): by then the
+# worker has them in memory or the other worker has written them to the session's cache.
+LONGEST_FIRST = ("test_multiprocess.py", "test_tuning_objective.py", "test_tuning_starts.py", "test_core.py",
+                 "test_tuning_cli.py", "test_identify.py", "test_study.py", "test_limits.py", "test_ref_file.py",
+                 "test_benchmarks.py", "test_sensor.py", "test_bench_peer.py", "test_compare_batch.py",
+                 "test_compare.py", "test_tuning_engine.py")
+
+
+# Files that compile the same tuning programs (test_tuning_objective's jobs are `anfc study --quick`'s;
+# test_tuning_engine's SMALL job is test_tuning_cli's): with `--dist loadgroup` (the README's command)
+# they run on one worker, in LONGEST_FIRST order, so the later ones find the programs compiled.
+# Every other file is a group of its own: a worker runs a whole file, as --dist loadfile would.
+SAME_WORKER = {name: "tuning" for name in ("test_tuning_objective.py", "test_tuning_cli.py", "test_study.py",
+                                           "test_tuning_engine.py", "test_bench_grad_tuning.py")}
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's order is kept
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(SAME_WORKER.get(item.path.name, item.path.name)))
 
 
 @pytest.fixture(scope="session")

@@ -18,9 +18,12 @@ from scale import saturation  # noqa: E402
 RUN = os.path.join(ROOT, "benchmarks", "run.py")
 
 
-def _worker(section, dtype, cfg):
+def _worker(section, dtype, cfg, env):
+    """The RECORD lines of one benchmark worker (a process of its own: it sets its dtype before JAX
+    starts), with the session's compilation cache (``subprocess_env``): the three scale workers below
+    run the same float32 batch-16 program, compiled once."""
     out = subprocess.run([sys.executable, RUN, "--worker", section, "--dtype", dtype, "--config", json.dumps(cfg)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=120)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=120, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     return [json.loads(line[7:]) for line in out.stdout.splitlines() if line.startswith("RECORD ")]
 
@@ -32,7 +35,7 @@ def test_agree_digits_by_hand():
 
 
 @pytest.mark.slow
-def test_python_control_pid_is_the_projects_pid():
+def test_python_control_pid_is_the_projects_pid(subprocess_env):
     """The peer worker on 0.5 s of paper case 1 (max|e1| over t ≥ 0.25 s).
 
     Both loops are float64 with the same arithmetic (numpy_ref's plant formula, RK4 with the
@@ -43,7 +46,8 @@ def test_python_control_pid_is_the_projects_pid():
     (checked below), so a loop that differs in any term fails.
     """
     pytest.importorskip("control")
-    [rec] = _worker("peer", "float64", {"horizon": 0.5, "transient": 0.25, "jax_batches": [], "jax_steps": 100})
+    [rec] = _worker("peer", "float64", {"horizon": 0.5, "transient": 0.25, "jax_batches": [], "jax_steps": 100},
+                    subprocess_env)
     assert (rec["section"], rec["impl"], rec["controller"], rec["dtype"], rec["batch"], rec["steps"]) == \
         ("peer", "python-control", "pid", "float64", 1, 500)
     assert rec["steps_per_second"] == pytest.approx(500 / rec["seconds"], rel=1e-12)
@@ -123,10 +127,10 @@ def test_sine_batch_equals_the_per_run_references():
 
 
 @pytest.mark.slow
-def test_scale_worker_on_cpu_sweeps_to_its_cap():
+def test_scale_worker_on_cpu_sweeps_to_its_cap(subprocess_env):
     cfg = {"dtype": "float32", "steps": 50, "log2_min": 4, "log2_max_gpu": 20, "log2_max_cpu": 5,
            "point_budget_s": 60.0, "total_budget_s": 120.0, "mem_fraction": 0.5}
-    recs = _worker("scale", "float32", cfg)
+    recs = _worker("scale", "float32", cfg, subprocess_env)
     assert [r["batch"] for r in recs] == [16, 32]
     for r in recs:
         assert (r["platform"], r["dtype"], r["steps"]) == ("cpu", "float32", 50)
@@ -135,20 +139,20 @@ def test_scale_worker_on_cpu_sweeps_to_its_cap():
 
 
 @pytest.mark.slow
-def test_scale_worker_stops_on_its_budgets():
+def test_scale_worker_stops_on_its_budgets(subprocess_env):
     base = {"dtype": "float32", "steps": 50, "log2_min": 4, "log2_max_gpu": 20, "log2_max_cpu": 6,
             "point_budget_s": 60.0, "total_budget_s": 120.0, "mem_fraction": 0.5}
-    [mem] = _worker("scale", "float32", dict(base, mem_fraction=1e-12))
+    [mem] = _worker("scale", "float32", dict(base, mem_fraction=1e-12), subprocess_env)
     assert mem["steps_per_second"] is None and "XLA buffers" in mem["stopped"] and mem["batch"] == 16
-    [slow] = _worker("scale", "float32", dict(base, point_budget_s=1e-3))  # compiling alone exceeds it
+    [slow] = _worker("scale", "float32", dict(base, point_budget_s=1e-3), subprocess_env)  # loading alone exceeds it
     assert slow["batch"] == 16 and slow["steps_per_second"] > 0 and "> point budget" in slow["stopped"]
 
 
 @pytest.mark.slow
 def test_device_gpu_without_a_gpu_exits_2_and_writes_nothing(tmp_path):
-    probe = subprocess.run([sys.executable, "-c", "import jax; print(jax.devices()[0].platform)"],
-                           stdout=subprocess.PIPE, text=True)
-    if probe.stdout.strip() == "gpu":
+    import jax
+
+    if any(d.platform == "gpu" for d in jax.devices()):  # the test process sees the host's devices too
         pytest.skip("this host has a GPU")
     out = tmp_path / "r.json"
     r = subprocess.run([sys.executable, RUN, "--device", "gpu", "--only", "scale", "--out", str(out)],
