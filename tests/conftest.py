@@ -41,8 +41,8 @@ LOOP_HORIZON = 3.0  # s: the closed-loop tests' horizon (the default transient, 
 # long files start first and the many short ones fill in after them; pyproject's addopts has
 # --no-loadscope-reorder (xdist would otherwise order the files by their number of tests and
 # start the long, few-test files last). Other files keep their order, after these. test_study comes
-# a few files after test_tuning_objective, whose gradient jobs are the study's (--quick): by then the
-# worker has them in memory or the other worker has written them to the session's cache.
+# after test_tuning_objective, whose gradient jobs are the study's (--quick): both are in the
+# SAME_WORKER group below, so the study finds those programs compiled in its worker's memory.
 LONGEST_FIRST = ("test_multiprocess.py", "test_tuning_objective.py", "test_tuning_starts.py", "test_core.py",
                  "test_tuning_cli.py", "test_identify.py", "test_study.py", "test_limits.py", "test_ref_file.py",
                  "test_benchmarks.py", "test_sensor.py", "test_bench_peer.py", "test_compare_batch.py",

@@ -305,9 +305,10 @@ def test_pid_info_names_the_binding_cap():
 def _cases(pre, n_seeds=2, horizon=4.0):
     """Family references (5 families × n_seeds), scaled to the servo: the acceleration its torque
     delivers, (u_max/J)/(30 N·m/0.21 kg·m²), relative to the paper servo's for which the families
-    are sized (families.servo_limits is not on this branch yet)."""
+    are sized (the acceleration part of families.servo_limits; these cases predate it and are kept, so
+    that the start verdicts stay the ones measured)."""
     refs = [families.generate(range(5), families.FAMILIES, seed, horizon, pre.ramp)[0] for seed in range(n_seeds)]
-    refs = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *refs)
+    refs = _cat(refs)
     s = (pre.plant.u_max / (pre.model.J_m + pre.model.J_l)) / (30.0 / 0.21)
     return refs._replace(amp=refs.amp * s, chirp_amp=refs.chirp_amp * s, move_dx=refs.move_dx * s,
                          offset=refs.offset * s)
