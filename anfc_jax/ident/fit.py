@@ -157,10 +157,10 @@ def prepare(preset, rec: Recording, opt: FitOptions) -> Problem:
     space = model.Space.of(preset, opt.fit, opt.box, opt.start)
     substeps = preset.sim.substeps * max(1, int(round(h / preset.sim.h)))
     scfg, sp = _speed_config(preset, rec, opt.use_speeds)
-    setup = model.Setup(space, h, substeps, space.structure(), scfg)
     ua = model.applied_torque(rec.u, delay, float(preset.plant.u_max))
     train = model.make_segments(rec, ua, L, 0, n_train, scfg, sp)
     test = model.make_segments(rec, ua, L, n_train, n, scfg, sp)
+    setup = model.Setup(space, h, substeps, space.structure(), scfg, train.U.shape[0])
     sig = angle_scale(preset)
     gain = _estimator_gain(scfg, sp, h) if scfg is not None else 1.0 / h
     sc = model.Scales(jnp.asarray(sig), jnp.asarray(sig * gain),
@@ -179,27 +179,27 @@ def _jit(setup, name, fn, static=()):
 
 class Eval:
     """Residuals of one fixed model on any segments: the fit's global vector ``g``, or a given
-    ``plant`` with an encoder ``offset`` (the truth of a simulated recording). One compiled
-    program per kind and setup."""
+    ``plant`` with an encoder ``offset`` (the truth of a simulated recording). Both run the same
+    compiled programs (``gn.residuals_pl``, ``gn.jvp_pl``: the plant is a traced argument), and a
+    set of fewer segments than the training set is padded to it (``gn.padded``): one residual and
+    one state-JVP program per setup and segment length."""
 
     def __init__(self, pb: "Problem", g=None, plant=None, offset: float = 0.0):
         self.pb, self.g, self.plant, self.offset = pb, g, plant, float(offset)
-        setup = pb.setup
-        if plant is None:
-            self._res = gn._residual_fn(setup)
-            self._args = lambda: (self.g,)
-            self._jvp = lambda D, seg, sc: gn._jvp_d(setup)(self.g, D, seg, sc, pb.sp)
-        else:
-            self._res = _jit(setup, "res_pl", lambda pl, off, D, seg, sc, sp: model.residuals_of(
-                setup, pl, off, D, seg, sc, sp)[0])
-            self._args = lambda: (self.plant, self.offset)
 
-            f = _jit(setup, "jvp_pl", lambda pl, off, D, seg, sc, sp: gn.jvp_states(
-                lambda d: model.residuals_of(setup, pl, off, d, seg, sc, sp)[0], D))
-            self._jvp = lambda D, seg, sc: f(self.plant, self.offset, D, seg, sc, pb.sp)
+    def _model(self, sc):
+        if self.plant is None:
+            return gn._plant_fn(self.pb.setup.space)(self.g, sc.offset)
+        return gn.as_plant(self.plant), jnp.asarray(self.offset, dtype=jnp.float64)
+
+    def _res(self, D, seg, sc):
+        return gn.residuals_pl(self.pb.setup, *self._model(sc), D, seg, sc, self.pb.sp)
+
+    def _jvp(self, D, seg, sc):
+        return gn.jvp_pl(self.pb.setup, *self._model(sc), D, seg, sc, self.pb.sp)
 
     def res(self, D, seg, sc=None):
-        return self._res(*self._args(), D, seg, self.pb.sc if sc is None else sc, self.pb.sp)
+        return self._res(D, seg, self.pb.sc if sc is None else sc)
 
     def cost(self, D, seg, sc=None) -> float:
         v = float(jnp.sum(model.huber(self.res(D, seg, sc))))
@@ -222,21 +222,30 @@ class Eval:
         lowers that segment's loss. Friction (tanh(ω/ω_c)) and backlash make these small problems
         nonlinear enough that plain Gauss-Newton steps can overshoot, and a lightly damped resonance
         makes them non-convex over many periods: ``grow`` solves on the first L/8, L/4, L/2 samples
-        first (each horizon starting where the shorter one ended), then on all L."""
+        first (each horizon starting where the shorter one ended), then on all L. A set of fewer
+        segments than the training set runs padded to it (``gn.padded``), the padding never stepped
+        and left out of the costs."""
+        S = int(D.shape[0])
+        D, seg, _ = gn.padded(self.pb.setup, D, seg)
+        D = self._solve(D, seg, S, sc, iters, lam0, grow)
+        return D if D.shape[0] == S else D[:S]
+
+    def _solve(self, D, seg, S, sc, iters, lam0, grow):
         if grow and seg.full:
             L = seg.U.shape[1]
             for n in (L // 8, L // 4, L // 2):
                 if n >= 8:
-                    D = self.solve_states(D, seg.with_horizon(n), sc, iters, lam0)
-        c = self.seg_costs(D, seg, sc)
+                    D = self._solve(D, seg.with_horizon(n), S, sc, iters, lam0, False)
+        pad = int(D.shape[0]) - S  # the padding: damping lam0, steps never kept
+        c = self.seg_costs(D, seg, sc)[:S]
         lam = np.full(c.shape, lam0)
         for _ in range(iters):
             H, b = self._normal_d(D, seg, sc)
-            dD = _lm_d(H, b, jnp.asarray(lam))
-            c_new = self.seg_costs(D + dD, seg, sc)
+            dD = _lm_d(H, b, jnp.asarray(np.concatenate([lam, np.full(pad, lam0)])))
+            c_new = self.seg_costs(D + dD, seg, sc)[:S]
             ok = c_new < c
             gain = float(np.sum(np.where(ok, c - c_new, 0.0)))
-            D = jnp.where(jnp.asarray(ok)[:, None], D + dD, D)
+            D = jnp.where(jnp.asarray(np.concatenate([ok, np.zeros(pad, bool)]))[:, None], D + dD, D)
             c = np.where(ok, c_new, c)
             lam = np.where(ok, np.maximum(lam / 3, 1e-9), lam * 8)
             if gain <= 1e-10 * float(np.sum(c)) and (ok.any() or np.all(lam > 1e8)):

@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import model
 
@@ -45,16 +46,19 @@ def normal_equations(setup, g, D, seg, sc, sp=None, fd_step: float = 1e-6) -> No
     ≈ 30× slower than the primal (measured: 0.15 s against 5 ms for 64 segments of 250 samples,
     9 parameters, and 10 s for the 10 tangents of jacfwd); 2·n_g primal runs cost ≈ 20×.
     """
-    res = _residual_fn(setup)
-    r = res(g, D, seg, sc, sp)
-    S, L, C = r.shape
+    D, seg, S = padded(setup, D, seg)
+    res, plant = _program(setup, "res"), _plant_fn(setup.space)
+    r = res(*plant(g, sc.offset), D, seg, sc, sp)
+    _, L, C = r.shape
     cols = []
     for i in range(g.shape[0]):
         e = jnp.zeros_like(g).at[i].set(fd_step)
-        cols.append((res(g + e, D, seg, sc, sp) - res(g - e, D, seg, sc, sp)) / (2 * fd_step))
-    A = jnp.stack(cols, axis=-1).reshape(S, L * C, -1)
-    B = jnp.moveaxis(_jvp_d(setup)(g, D, seg, sc, sp), 0, -1).reshape(S, L * C, 4)
-    return _assemble(A, B, r.reshape(S, L * C))
+        cols.append((res(*plant(g + e, sc.offset), D, seg, sc, sp) - res(*plant(g - e, sc.offset), D, seg, sc, sp))
+                    / (2 * fd_step))
+    A = _unpad(jnp.stack(cols, axis=-1), S).reshape(S, L * C, -1)
+    jvp = _program(setup, "jvp")(*plant(g, sc.offset), D, seg, sc, sp)
+    B = jnp.moveaxis(_unpad(jvp, S, axis=1), 0, -1).reshape(S, L * C, 4)
+    return _assemble(A, B, _unpad(r, S).reshape(S, L * C))
 
 
 @jax.jit
@@ -71,11 +75,75 @@ def _assemble(A, B, r):
 _CACHE: dict = {}
 
 
-def _residual_fn(setup):
-    key = ("res", setup)
+def program_key(setup) -> "model.Setup":
+    """What the compiled residual programs depend on: the time step, substeps, plant structure and
+    speed estimator. Not the numbers of the parameter space (start values, the preset's fixed
+    fields, the backlash and friction shapes), which enter through the traced plant, nor the
+    segment count to pad to: fits of the same structure and segment shapes share one program."""
+    return setup._replace(space=None, n_seg=None)
+
+
+def _program(setup, kind: str):
+    """The jitted residuals ("res", (S, L, C)) or their state JVP ("jvp", (4, S, L, C)) of a given
+    plant and encoder offset: f(pl, off, D, seg, sc, sp)."""
+    key = (kind, program_key(setup))
     if key not in _CACHE:
-        _CACHE[key] = jax.jit(lambda g, D, seg, sc, sp: model.residuals(setup, g, D, seg, sc, sp)[0])
+        st = key[1]
+        if kind == "res":
+            f = lambda pl, off, D, seg, sc, sp: model.residuals_of(st, pl, off, D, seg, sc, sp)[0]
+        else:
+            f = lambda pl, off, D, seg, sc, sp: jvp_states(
+                lambda d: model.residuals_of(st, pl, off, d, seg, sc, sp)[0], D)
+        _CACHE[key] = jax.jit(f)
     return _CACHE[key]
+
+
+def as_plant(pl):
+    """Every field of a PlantParams as a float64 array (so a given plant and one of θ hit one program)."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.float64), pl)
+
+
+def _plant_fn(space):
+    """(plant of θ, offset in rad) of the global vector g: a small program per space."""
+    key = ("plant", space)
+    if key not in _CACHE:
+        _CACHE[key] = jax.jit(lambda g, unit: (as_plant(space.plant(g[:-1])),
+                                               jnp.asarray(g[-1] * unit, dtype=jnp.float64)))
+    return _CACHE[key]
+
+
+def padded(setup, D, seg):
+    """(D, seg, S): a set of S < ``setup.n_seg`` segments padded to n_seg (copies of its first
+    segment, whose results ``_unpad`` drops), so that the held-out segments run the training
+    segments' program; segments are independent, so the first S results are those of the set."""
+    S = int(D.shape[0])
+    n = getattr(setup, "n_seg", None)
+    if n is None or S >= n:
+        return D, seg, S
+    pad = lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[:1], n - S, axis=0)])
+    D = jnp.concatenate([jnp.asarray(D), jnp.broadcast_to(jnp.asarray(D)[:1], (n - S,) + tuple(D.shape[1:]))])
+    return D, jax.tree_util.tree_map(pad, seg), S
+
+
+def _unpad(a, S: int, axis: int = 0):
+    return a if a.shape[axis] == S else jax.lax.slice_in_dim(a, 0, S, axis=axis)
+
+
+def residuals_pl(setup, pl, off, D, seg, sc, sp=None):
+    """(S, L, C) residuals of plant ``pl`` with encoder offset ``off`` (rad)."""
+    Dp, segp, S = padded(setup, D, seg)
+    return _unpad(_program(setup, "res")(pl, off, Dp, segp, sc, sp), S)
+
+
+def jvp_pl(setup, pl, off, D, seg, sc, sp=None):
+    """(4, S, L, C): ``jvp_states`` of ``residuals_pl``."""
+    Dp, segp, S = padded(setup, D, seg)
+    return _unpad(_program(setup, "jvp")(pl, off, Dp, segp, sc, sp), S, axis=1)
+
+
+def _residual_fn(setup):
+    """f(g, D, seg, sc, sp): the residuals (S, L, C) at the global vector g."""
+    return lambda g, D, seg, sc, sp=None: residuals_pl(setup, *_plant_fn(setup.space)(g, sc.offset), D, seg, sc, sp)
 
 
 def jvp_states(fr, D):
@@ -86,11 +154,8 @@ def jvp_states(fr, D):
 
 
 def _jvp_d(setup):
-    key = ("jvp_d", setup)
-    if key not in _CACHE:
-        _CACHE[key] = jax.jit(lambda g, D, seg, sc, sp: jvp_states(
-            lambda d: model.residuals(setup, g, d, seg, sc, sp)[0], D))
-    return _CACHE[key]
+    """f(g, D, seg, sc, sp): ``jvp_states`` of the residuals at the global vector g."""
+    return lambda g, D, seg, sc, sp=None: jvp_pl(setup, *_plant_fn(setup.space)(g, sc.offset), D, seg, sc, sp)
 
 
 def reduced(ne: Normal, lam=0.0):

@@ -182,6 +182,7 @@ class Setup(NamedTuple):
     substeps: int
     st: PlantStructure
     speed_cfg: Any  # SensorConfig of the speed estimator for the speed residuals, or None (angles only)
+    n_seg: Optional[int] = None  # smaller segment sets are padded to this many (the training set's), see gn.padded
 
 
 def applied_torque(u_cmd: np.ndarray, delay: int, u_max: float) -> np.ndarray:
