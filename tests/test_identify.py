@@ -31,13 +31,23 @@ def _recording(truth, guess, duration, seed=0):
     return rec, info
 
 
+SHORT = 3.0  # s: the record of the fits below
+
+
+def _short_segment():
+    """s: the segment of the recovery fit (auto_segment of its guess, 38 samples), which the α fits
+    use too: fits of one record length, segment length and plant structure run one compiled
+    residual program and one state-JVP program (the plant is a traced argument of both)."""
+    return fit.auto_segment(_guess(_servo("light")).model, _servo("light").sim.h)
+
+
 @pytest.fixture(scope="module")
 def short_recording():
     """light, realistic sensor with seeded noise, 3 s designed from a guess off by up to 1.6×:
     (truth, guess, recording)."""
     truth = _servo("light")
     guess = _guess(truth)
-    rec, _ = _recording(truth, guess, 3.0)
+    rec, _ = _recording(truth, guess, SHORT)
     return truth, guess, rec
 
 
@@ -63,10 +73,10 @@ def test_recovery_on_a_short_recording(short_recording):
 @pytest.fixture(scope="module")
 def gradient_point(short_recording):
     """The problem of the recovery fit on its held-out segments (its setup and segment shapes: the
-    residual and state-JVP programs are those of the fit's held-out prediction; speeds through the
-    speed estimator included; 15 segments, where the reverse-mode program of the 63 training
-    segments compiles about twice as long), a point a few % off the truth (g) with seeded state
-    corrections D, and the reverse-mode gradient of the fit loss there (one compiled reverse-mode
+    residual and state-JVP programs are the fit's, the 15 held-out segments running padded to the
+    63 training segments; speeds through the speed estimator included; the reverse-mode program is
+    of the 15 segments, that of the 63 compiles about twice as long), a point a few % off the truth
+    (g) with seeded state corrections D, and the reverse-mode gradient of the fit loss there (one compiled reverse-mode
     program for both gradient tests)."""
     truth, guess, rec = short_recording
     pb = fit.prepare(guess, rec, fit.FitOptions(progress=False))
@@ -137,8 +147,8 @@ def test_alpha_is_flagged_when_the_gap_is_never_crossed():
     truth = _servo("light")
     p = truth.plant
     names = ("J_m", "J_l", "k", "alpha", "b_m", "b_l")
-    opt = fit.FitOptions(fit=names, progress=False, lm_iters=15)
-    rec, info = record.simulate(truth, _small_twist(truth, 2.0))
+    opt = fit.FitOptions(fit=names, progress=False, lm_iters=15, segment=_short_segment())
+    rec, info = record.simulate(truth, _small_twist(truth, SHORT))
     tw = info["x"][:, 2] - info["x"][:, 0]
     assert np.max(np.abs(tw)) < 0.3 * p.alpha  # never near a contact side
     res, _ = fit.run(truth, rec, opt)
@@ -151,7 +161,7 @@ def test_alpha_is_flagged_when_the_gap_is_never_crossed():
     for n in ("J_m", "J_l"):
         assert n not in res.flags and abs(v[n] / getattr(p, n) - 1) < 0.05, (n, v[n], res.flags)
     # the same servo with a record that crosses the gap determines α
-    rec2, info2 = _recording(truth, truth, 2.0)
+    rec2, info2 = _recording(truth, truth, SHORT)
     tw = info2["x"][:, 2] - info2["x"][:, 0]
     assert tw.min() < -p.alpha and tw.max() > p.alpha
     res2, _ = fit.run(truth, rec2, opt)
