@@ -9,19 +9,27 @@ import subprocess
 import sys
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from anfc_jax.config import presets
-from tuning import cli, config, evaluate, optimize, pipeline
+from tuning import cli, config, evaluate, optimize, pipeline, space, study as study_mod
 from tuning.engine import Engine
 
-SMALL = ["--preset", "default", "--controller", "anfc", "--params", "k,phiinf2,lam1_2", "--horizon", "0.3",
-         "--batch", "3", "--steps", "8", "--checkpoint-every", "4", "--val-every", "4", "--val-n", "3",
-         "--val-horizon", "0.5", "--holdout", "3", "--holdout-horizon", "0.5", "--init", "start", "--quiet",
-         "--lr", "0.05", "--popsize", "4"]
-POPSIZE = 4  # the baseline: 8 Adam steps of 3 rollouts = 2 generations of 4 candidates
+# The study's --quick tuning job (tuning.study.QUICK; ANFC's study parameter space, the tuner's
+# default): its training, validation and CMA-ES programs are those test_tuning_objective.py and
+# test_study.py compile (one xdist worker, tests/conftest.py SAME_WORKER), found compiled, not
+# compiled again (the ANFC gradient alone takes ~13 s on the 2-core machine)
+Q = study_mod.QUICK
+PARAMS = space.DEFAULT_PARAMS["anfc"]  # k, lam, phiinf2..4 (= study_tune.study_space("anfc"))
+SMALL = ["--preset", "default", "--controller", "anfc", "--params", PARAMS, "--horizon", str(Q["train_horizon"]),
+         "--batch", str(Q["train_batch"]), "--steps", "8", "--checkpoint-every", "4", "--val-every", "4",
+         "--val-n", str(Q["val_n"]), "--val-horizon", str(Q["val_horizon"]), "--holdout", "3",
+         "--holdout-horizon", "0.5", "--init", "start", "--quiet", "--lr", "0.05", "--popsize", str(Q["popsize"])]
+B = Q["train_batch"]  # 4 rollouts per Adam step
+POPSIZE = Q["popsize"]  # the baseline: 8 Adam steps of 4 rollouts = 2 generations of 4 candidates
 TIGHTEN = ["--tighten", "--tighten-factor", "0.3", "--tighten-steps", "1"]
 
 
@@ -62,7 +70,7 @@ def _assert_same_run(a, b):
 @pytest.mark.slow
 def test_outputs_of_a_run(ref_run):
     h = _history(ref_run)
-    assert len(h["steps"]) == 8 and h["rollouts"]["adam"] == 8 * 3
+    assert len(h["steps"]) == 8 and h["rollouts"]["adam"] == 8 * B
     assert set(h["steps"][0]) >= {"loss", "barrier", "track", "effort", "chatter", "saturation", "budget",
                                   "diverged", "grad_norm", "wall_s"}
     assert [v["where"] for v in h["validations"]] == ["start:preset", "adam:4", "adam:8"]
@@ -78,7 +86,8 @@ def test_outputs_of_a_run(ref_run):
         assert tuned.anfc.k[0] == pytest.approx(h["tuned"]["k1"], rel=1e-12)
         assert tuned.anfc.phiinf[1] == pytest.approx(h["tuned"]["phiinf2"], rel=1e-12)
         assert tuned.anfc.phi0[1] == d.anfc.phi0[1]  # ratio tie: constant F2 stays constant
-        assert tuned.anfc.lam[1] == d.anfc.lam[1]  # only lam1_2 of the λ is tuned
+        assert tuned.anfc.lam[0][1] == pytest.approx(h["tuned"]["lam1_2"], rel=1e-12)
+        assert tuned.anfc.phiinf[0] == d.anfc.phiinf[0]  # only phiinf2..4 of the φ∞ are tuned: F1 stays
     assert set(h["holdout"]["after"]) >= {"violation_rate_runs", "max_abs_e1_after_p95", "tv_u_mean", "diverged",
                                          "saturated_share_mean", "inner_violation_rate_runs"}
     assert h["start"]["effort_basis"].startswith("1.4 x the preset")
@@ -86,14 +95,23 @@ def test_outputs_of_a_run(ref_run):
 
 @pytest.mark.slow
 def test_the_written_preset_scores_what_history_says(ref_run):
-    """tuned.toml, read back and validated again, gives the selected point's validation record."""
+    """tuned.toml, read back and validated again, gives the selected point's validation record.
+
+    Scored by the start's validation objective (the loss's width term is measured from the start's
+    φ∞, and this job widens φ∞4), whose parameters at tuned.toml's point are every entry of
+    tuned.toml's table, the entries not tuned included."""
     h = _history(ref_run)
     s = config.validate(cli_config(SMALL))
     eng = Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
-    eng.prepare()
+    start = eng.prepare()
     tp = presets.load(os.path.join(ref_run, "tuned.toml"))
-    obj = eng.objective(tp.params("anfc"), tp.sim.gain_form, validation=True)
-    rec = eng.validate(obj, s.space.encode(tp.params("anfc")), "check", keep=False)
+    assert tp.sim.gain_form == start.gain_form
+    u = s.space.encode(tp.params("anfc"))
+    scored, written = start.val.params(u), tp.params("anfc")
+    assert jax.tree_util.tree_structure(scored) == jax.tree_util.tree_structure(written)
+    for a, b in zip(jax.tree_util.tree_leaves(scored), jax.tree_util.tree_leaves(written)):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12)
+    rec = eng.validate(start.val, u, "check", keep=False)
     assert rec["summary"]["loss"] == pytest.approx(h["result"]["summary"]["loss"], rel=1e-9)
 
 
@@ -199,7 +217,7 @@ def _other_config(src, dst):
 @pytest.mark.parametrize("make,msg", [
     (_truncated, "is not a readable .npz file (truncated or another format)"),
     (_foreign, "is not an anfc-tune checkpoint: it has no 'meta' entry"),
-    (_misfit, "does not fit this configuration: array 'u' is float64 (2,), expected float64 (6,)"),
+    (_misfit, "does not fit this configuration: array 'u' is float64 (2,), expected float64 (23,)"),
     (_other_config, "was written by a different configuration: seed = 5 there, 0 now"),
 ])
 def test_bad_checkpoint_exit_2_one_line_nothing_changed(ref_run, tmp_path, capsys, make, msg):
@@ -222,7 +240,7 @@ def test_cmaes_optimizer_never_ends_above_its_start(tmp_path):
     out = str(tmp_path / "cm")
     assert cli.main(SMALL + ["--out", out, "--optimizer", "cmaes", "--no-figures"]) == 0  # 8 steps = 2 gens of 4
     h = _history(out)
-    assert h["rollouts"]["cmaes"] == 2 * 4 * 3 and len(h["cmaes"]["history"]) == 2
+    assert h["rollouts"]["cmaes"] == 2 * POPSIZE * B and len(h["cmaes"]["history"]) == 2
     wheres = [v["where"] for v in h["validations"]]
     assert wheres == ["start:preset", "cmaes:2:mean", "cmaes:2:best"]  # val-every 4 > 2 generations: at the end
     start = h["validations"][0]
@@ -236,7 +254,7 @@ def test_baseline_spends_the_rollouts_of_the_local_stage(ref_run):
     b = h["baseline"]
     adam_steps = len(h["steps"])
     assert b["generations"] == adam_steps // POPSIZE == len(b["history"])
-    assert b["rollouts"] == b["generations"] * POPSIZE * 3 == h["rollouts"]["adam"]  # 8 steps × 3 = 2 gens × 4 × 3
+    assert b["rollouts"] == b["generations"] * POPSIZE * B == h["rollouts"]["adam"]  # 8 steps × 4 = 2 gens × 4 × 4
     bp = presets.load(os.path.join(ref_run, "baseline_cmaes.toml"))
     assert bp.description == "CMA-ES baseline" and bp.sim.gain_form == "derived"
     assert b["holdout"]["n_runs"] == 3 and b["selected"].startswith("baseline:")
