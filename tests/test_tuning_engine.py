@@ -1,23 +1,33 @@
 """The tuning engine: constraints and the selection order, the validation gate (the returned point
 is the best *validated* one, never worse than the start), the global stage when the start
-diverges. Tiny jobs (short horizons, 3 cases) sharing one compiled objective."""
+diverges. Tiny jobs (the study's --quick job: 0.5 s, 4 cases) sharing one compiled objective."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from tuning import config, problem, select
+from anfc_jax.config import presets
+from tuning import config, problem, select, space, study as study_mod
 from tuning.engine import Engine
 
-SMALL = dict(preset="default", controller="anfc", params="k,phiinf2,lam1_2", horizon=0.3, batch=3, val_n=3,
-             val_horizon=0.5, init="start", val_every=2, patience=0)
+# the study's --quick tuning job (tuning.study.QUICK, ANFC's study space), test_tuning_cli's job:
+# its training, validation and CMA-ES programs are compiled by test_tuning_objective.py,
+# test_tuning_cli.py and test_study.py on the same xdist worker (tests/conftest.py SAME_WORKER)
+Q = study_mod.QUICK
+B = Q["train_batch"]  # 4
+SMALL = dict(preset="default", controller="anfc", params=space.DEFAULT_PARAMS["anfc"], horizon=Q["train_horizon"],
+             batch=B, val_n=Q["val_n"], val_horizon=Q["val_horizon"], init="start", val_every=2, patience=0,
+             popsize=Q["popsize"])
+PAPER_K = (2.0, 4.0, 8.0, 3.0)  # the paper's printed gains: they diverge (SPEC.md)
 
 
-def _engine(**kw):
+def _engine(run_preset=None, **kw):
+    """(setup, engine) of SMALL with ``kw``; ``run_preset``: a Preset the engine runs instead of the named one."""
     s = config.validate(config.TuneConfig(**{**SMALL, **kw}))
-    return s, Engine(s.preset, s.settings, log=lambda *_: None, progress=False)
+    return s, Engine(s.preset if run_preset is None else run_preset, s.settings, log=lambda *_: None, progress=False)
 
 
 def _summary(**kw):
@@ -109,10 +119,9 @@ def test_never_worse_than_a_start_that_is_already_the_optimum():
 @pytest.mark.slow
 def test_the_selection_takes_a_better_validated_iterate():
     """A real job that improves, on the file's one job shape (the programs the other tests
-    compiled): every Adam iterate validates better than the start, adam:2 best (measured with
-    the issue-19 default law: 0.295 at the start, 0.109, 0.131, 0.166; at lr 0.05-0.3 the last
-    iterate is the best), so the returned point is the best validated iterate, neither the
-    start nor the last."""
+    compiled): adam:4 validates best (measured on the study's --quick job: 0.269 at the start,
+    2.4e5 at adam:2, which overshoots, 0.136, 0.145; at lr 0.2-0.25 the last iterate is the
+    best), so the returned point is the best validated iterate, neither the start nor the last."""
     s, eng = _engine(steps=6, lr=0.5)
     start = eng.prepare()
     eng.adam(start, None)
@@ -122,27 +131,32 @@ def test_the_selection_takes_a_better_validated_iterate():
     assert res["where"] == best["where"] != "start:preset"  # this job does improve on validation
     assert best["where"] != vals[-1]["where"]  # and its best is not its last iterate
     assert res["summary"]["loss"] < vals[0]["summary"]["loss"]
-    assert eng.state["rollouts"]["adam"] == 6 * 3  # one minibatch of 3 cases per step
-    assert eng.state["rollouts"]["validation"] == pytest.approx((2 + 3) * 3 * 0.5 / 0.3)  # given ×2 (the start reuses it), 3 Adam
+    assert eng.state["rollouts"]["adam"] == 6 * B  # one minibatch of B cases per step
+    val = SMALL["val_n"] * SMALL["val_horizon"] / SMALL["horizon"]  # one validation in training rollouts
+    assert eng.state["rollouts"]["validation"] == pytest.approx((2 + 3) * val)  # given ×2 (the start reuses it), 3 Adam
 
 
 # ------------------------------------------------------------------ a diverging start
 
 @pytest.mark.slow
 def test_a_diverging_start_runs_the_global_stage():
-    s, eng = _engine(preset="paper", global_generations=2, popsize=4)
+    """The default preset with the paper's printed gains k (which diverge): the job's programs
+    (the paper preset itself, with its own gain form and feed-forward, compiles programs of its own)."""
+    d = presets.get("default")
+    s, eng = _engine(run_preset=d.replace(anfc=dataclasses.replace(d.anfc, k=PAPER_K)), global_generations=2)
     start = eng.prepare()
+    np.testing.assert_array_equal(np.asarray(start.base.k), PAPER_K)
     assert "diverged" in eng.state["best"]["verdict"]["violated"] and eng.needs_global()
     start = eng.global_stage(start)
     g = [v["where"] for v in eng.state["validations"] if v["where"].startswith("global")]
     assert g == ["global:2:mean", "global:2:best"]
-    assert eng.state["rollouts"]["global"] == 2 * 4 * 3
+    assert eng.state["rollouts"]["global"] == 2 * SMALL["popsize"] * B
     assert eng.state["start"]["global"]["generations"] == 2
     best = eng.state["best"]
     assert eng.state["start"]["global"]["improved"] == best["where"].startswith("global")
     np.testing.assert_allclose(start.u0, best["u"], rtol=1e-12)  # the local stage starts at the best validated
     # a start that does not diverge or saturate skips it
-    s2, eng2 = _engine(global_generations=2, popsize=4)
+    s2, eng2 = _engine(global_generations=2)
     eng2.prepare()
     assert not eng2.needs_global()
     assert math.isfinite(eng2.state["start"]["effort_budget"])
