@@ -9,6 +9,7 @@ from anfc_jax.sim import ref_table, references
 from anfc_jax.sim.rollout import rollout
 
 A, P = 5.0, 3.0
+CMP_H, CMP_SEED = 0.5, 5  # the compares' horizon (s) and seed: tests/test_compare.py's H and --seed
 
 
 def _sine_cols(T=3.0, h=1e-3, derivative=True):
@@ -215,19 +216,27 @@ def test_tune_bad_reference_file_exits_2_writing_nothing(tmp_path, capsys):
 @pytest.mark.slow
 def test_compare_file_reproduces_the_analytic_family_sine(tmp_path):
     """Case 0 of the sine family written on a 5 ms grid (with its derivatives): ``anfc compare
-    --reference-file`` gives case 0's metrics of ``--families sine`` for all three controllers to the
-    Hermite interpolation's accuracy, and case 1 runs the file on plant draw 1 of the analytic run."""
+    --reference-file`` gives case 0's metrics of the analytic run (the default families: case 0 is
+    the sine) for all three controllers to the Hermite interpolation's accuracy, and case 1 runs
+    the file on plant draw 1 (a perturbed plant: the kinds cycle with i, one "family").
+
+    The analytic run is tests/test_compare.py's (horizon 0.5 s, seed 5, one chunk of 4 cases with
+    the chirp case 3, shards of 8): the same static structure and programs as its compares, which
+    the session's compilation cache holds for whichever of the two files runs second."""
     import csv
 
     from anfc_jax.cli import batch as batch_cli
+    from anfc_jax.experiments import plant_draws
 
     f = tmp_path / "x_d.csv"
-    _family_sine_file(f, T=1.0, h=5e-3)
-    common = ["compare", "--n", "2", "--horizon", "1", "--no-figures", "--no-progress"]
-    assert batch_cli.main(common + ["--families", "sine", "--out", str(tmp_path / "a")]) == 0
-    assert batch_cli.main(common + ["--reference-file", str(f), "--out", str(tmp_path / "f")]) == 0
+    _family_sine_file(f, T=CMP_H, h=5e-3, seed=CMP_SEED)
+    common = ["compare", "--horizon", str(CMP_H), "--seed", str(CMP_SEED), "--no-figures", "--no-progress"]
+    assert batch_cli.main(common + ["--n", "4", "--chunk", "4", "--out", str(tmp_path / "a")]) == 0
+    assert batch_cli.main(common + ["--n", "2", "--reference-file", str(f), "--out", str(tmp_path / "f")]) == 0
     rows = {d: {(r["controller"], r["case"]): r for r in csv.DictReader(open(tmp_path / d / "runs.csv"))}
             for d in ("a", "f")}
+    pre = presets.get("default")
+    (draw1,), (kind1,) = plant_draws.generate([1], plant_draws.PLANT_KINDS, pre.plant, 20.0, CMP_SEED, CMP_H)
     for ctl in ("anfc", "anc", "pid"):
         a, b = rows["a"][(ctl, "0")], rows["f"][(ctl, "0")]
         assert (a["family"], b["family"], a["plant_kind"], b["plant_kind"]) == ("sine", "file", "nominal", "nominal")
@@ -237,8 +246,8 @@ def test_compare_file_reproduces_the_analytic_family_sine(tmp_path):
                          ("rms_du", 3e-4), ("peak_abs_u", 3e-4), ("u_req", 3e-4)):
             assert float(b[key]) == pytest.approx(float(a[key]), rel=rel), (ctl, key)
         assert float(a["max_abs_e1"]) > 1e-3  # a run that tracks something
-        a1, b1 = rows["a"][(ctl, "1")], rows["f"][(ctl, "1")]
-        assert a1["plant_kind"] == b1["plant_kind"] == "perturbed" and a1["J_l"] == b1["J_l"]
+        b1 = rows["f"][(ctl, "1")]
+        assert b1["plant_kind"] == kind1 == "perturbed" and float(b1["J_l"]) == draw1.J_l != pre.plant.J_l
 
 
 @pytest.mark.slow
