@@ -36,12 +36,41 @@ def _two(args, env, timeout=300):
 
 
 @pytest.fixture(scope="module")
-def two_process_rows(env, tmp_path_factory):
-    """(runs.csv, stderr of process 0) of the compare run by two processes of one CPU device each."""
-    two = str(tmp_path_factory.mktemp("two") / "out")
-    rcs, outs = _two(ARGS + ["--out", two], env)
+def two_process_run(env, tmp_path_factory):
+    """The compare run by two processes of one CPU device each, both SIGKILLed after the first
+    chunk and both restarted with --resume: {"runs_after_kill": whether runs.csv existed after the
+    kill, "rcs": the resumed processes' exit statuses, "log": process 0's stderr of the resumed
+    run, "rows": the final runs.csv (None if absent)}. Chunk 0 comes from the killed processes
+    (a fresh folder: the uninterrupted run's start), chunks 1-2 and the merge from the resumed
+    ones, so the rows compared with one process below are those of every step of a two-process
+    run, and one pair of process launches serves both tests."""
+    import signal
+    import time
+
+    from test_compare_batch import PAUSED_CLI
+
+    part = str(tmp_path_factory.mktemp("killed") / "out")
+    port = _port()
+    procs = [subprocess.Popen([sys.executable, "-c", PAUSED_CLI, *ARGS, "--out", part, "--coordinator",
+                               f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in (0, 1)]
+    first, t0 = os.path.join(part, "parts", "chunk_000000.csv"), time.time()
+    try:
+        while not os.path.exists(first):
+            assert all(p.poll() is None for p in procs), "a process ended before the first chunk"
+            assert time.time() - t0 < 240, "first chunk never appeared"
+            time.sleep(0.05)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.kill(p.pid, signal.SIGKILL)
+            p.wait(timeout=30)
+    runs = os.path.join(part, "runs.csv")
+    after_kill = os.path.exists(runs)
+    rcs, outs = _two(ARGS + ["--out", part, "--resume"], env)
     assert rcs == [0, 0], [o[1][-2000:] for o in outs]
-    return open(os.path.join(two, "runs.csv")).read(), outs[0][1]
+    return {"runs_after_kill": after_kill, "rcs": rcs, "log": outs[0][1],
+            "rows": open(runs).read() if os.path.exists(runs) else None}
 
 
 def _cli_count() -> int:
@@ -71,13 +100,14 @@ def one_process_runs(env, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_two_process_compare_equals_one_process(two_process_rows, one_process_runs):
-    """Byte-identical runs.csv: two processes of one CPU device each, one process with two
-    (virtual) devices and one process with one device (fixed-width shards, one program per
-    device: the device count does not change a bit)."""
-    rows, log = two_process_rows
+def test_two_process_compare_equals_one_process(two_process_run, one_process_runs):
+    """Byte-identical runs.csv: two processes of one CPU device each (two_process_run: its
+    first chunk from a fresh start, the rest resumed), one process with two (virtual) devices
+    and one process with one device (fixed-width shards, one program per device: the device
+    count does not change a bit)."""
+    rows, log = two_process_run["rows"], two_process_run["log"]
     assert "2 process(es)" in log
-    assert rows.count("\n") == 1 + 3 * 6
+    assert rows is not None and rows.count("\n") == 1 + 3 * 6
     for n in (2, 1):
         rc, err, one = one_process_runs[n]
         assert rc == 0, err
@@ -215,30 +245,13 @@ def test_two_process_tuning_step_equals_one_process(env, one_device_gradient):
 
 
 @pytest.mark.slow
-def test_killed_two_process_compare_resumes_to_the_same_rows(tmp_path, env, two_process_rows):
-    """Both processes SIGKILLed after the first chunk, then both restarted with --resume: the rows
-    of an uninterrupted run (the stale lock of the dead writer is taken over)."""
-    import signal
-    import time
-
-    from test_compare_batch import PAUSED_CLI
-
-    args = ARGS
-    part = str(tmp_path / "killed")
-    port = _port()
-    procs = [subprocess.Popen([sys.executable, "-c", PAUSED_CLI, *args, "--out", part, "--coordinator",
-                               f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in (0, 1)]
-    first, t0 = os.path.join(part, "parts", "chunk_000000.csv"), time.time()
-    while not os.path.exists(first):
-        assert all(p.poll() is None for p in procs), "a process ended before the first chunk"
-        assert time.time() - t0 < 240, "first chunk never appeared"
-        time.sleep(0.05)
-    for p in procs:
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait(timeout=30)
-    assert not os.path.exists(os.path.join(part, "runs.csv"))
-    rcs, outs = _two(args + ["--out", part, "--resume"], env)
-    assert rcs == [0, 0], [o[1][-2000:] for o in outs]
-    assert "resuming: 1 of 3 chunks already done" in outs[0][1]
-    assert open(os.path.join(part, "runs.csv")).read() == two_process_rows[0]
+def test_killed_two_process_compare_resumes_to_the_same_rows(two_process_run, one_process_runs):
+    """Both processes SIGKILLed after the first chunk, then both restarted with --resume
+    (two_process_run): the rows of an uninterrupted run (one process, one device; the stale
+    lock of the dead writer is taken over)."""
+    assert not two_process_run["runs_after_kill"]
+    assert two_process_run["rcs"] == [0, 0]
+    assert "resuming: 1 of 3 chunks already done" in two_process_run["log"]
+    rc, err, one = one_process_runs[1]
+    assert rc == 0 and one is not None, err[-1000:]
+    assert two_process_run["rows"] == one
