@@ -84,10 +84,12 @@ def _cli_count() -> int:
 @pytest.fixture(scope="module")
 def one_process_runs(env, tmp_path_factory):
     """{n: (exit status, stderr, runs.csv)} of ARGS in one process of n = 1 and 2 CPU devices, side by
-    side: the _cli_count() one split by --cpu-devices (no count in XLA_FLAGS), the other by XLA_FLAGS."""
+    side: the _cli_count() one split by --cpu-devices (no count in XLA_FLAGS), the other by XLA_FLAGS,
+    which wins over the --cpu-devices 3 it is given too."""
     base, opt, procs = tmp_path_factory.mktemp("one"), _cli_count(), {}
     for n in (1, 2):
-        extra, flags = (["--cpu-devices", str(n)], "") if n == opt else ([], f"--xla_force_host_platform_device_count={n}")
+        extra, flags = ((["--cpu-devices", str(n)], "") if n == opt else
+                        (["--cpu-devices", "3"], f"--xla_force_host_platform_device_count={n}"))
         procs[n] = subprocess.Popen([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", str(base / f"one{n}"),
                                      *extra], env=dict(env, XLA_FLAGS=flags), stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True)
@@ -142,7 +144,7 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env,
         assert "--cpu-devices" in err[-1] and "integer >= 1 or 'auto'" in err[-1], err
     code = ("import sys, jax; from anfc_jax import distributed as d; d.set_cpu_devices(sys.argv[1]); "
             "print(len(jax.devices()), d.cpu_device_count('auto'))")
-    cases = (("3", "", 3), ("auto", "", None), ("3", "--xla_force_host_platform_device_count=2", 2))
+    cases = (("3", "", 3), ("auto", "", None))  # "3" under a count in XLA_FLAGS: one_process_runs, below
     procs = [subprocess.Popen([sys.executable, "-c", code, value], env=dict(env, XLA_FLAGS=flags),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for value, flags, _ in cases]
     for (value, flags, want), p in zip(cases, procs):  # fresh processes side by side (a started backend stays)
@@ -161,10 +163,12 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env,
         a = build_parser().parse_args(argv)
         assert [d.cpu_devices(a), d.cpu_devices(a, several=True), d.cpu_devices(t)] == ["auto", 1, 1], cmd
     # the compare of one_process_runs split by --cpu-devices (a count other than the default) runs
-    # on that many devices
+    # on that many devices; the other one, given --cpu-devices 3 and a device count in XLA_FLAGS, on
+    # the XLA_FLAGS count
     n = _cli_count()
-    rc, err, _ = one_process_runs[n]
-    assert rc == 0 and f"{n} × cpu device(s)" in err, err[-1000:]
+    for m in (n, 3 - n):
+        rc, err, _ = one_process_runs[m]
+        assert rc == 0 and f"{m} × cpu device(s)" in err, (m, err[-1000:])
 
 
 # The data-parallel tuning step on PID's job: the batch sharding and the collectives are the same for
