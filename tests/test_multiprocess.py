@@ -36,12 +36,41 @@ def _two(args, env, timeout=300):
 
 
 @pytest.fixture(scope="module")
-def two_process_rows(env, tmp_path_factory):
-    """(runs.csv, stderr of process 0) of the compare run by two processes of one CPU device each."""
-    two = str(tmp_path_factory.mktemp("two") / "out")
-    rcs, outs = _two(ARGS + ["--out", two], env)
+def two_process_run(env, tmp_path_factory):
+    """The compare run by two processes of one CPU device each, both SIGKILLed after the first
+    chunk and both restarted with --resume: {"runs_after_kill": whether runs.csv existed after the
+    kill, "rcs": the resumed processes' exit statuses, "log": process 0's stderr of the resumed
+    run, "rows": the final runs.csv (None if absent)}. Chunk 0 comes from the killed processes
+    (a fresh folder: the uninterrupted run's start), chunks 1-2 and the merge from the resumed
+    ones, so the rows compared with one process below are those of every step of a two-process
+    run, and one pair of process launches serves both tests."""
+    import signal
+    import time
+
+    from test_compare_batch import PAUSED_CLI
+
+    part = str(tmp_path_factory.mktemp("killed") / "out")
+    port = _port()
+    procs = [subprocess.Popen([sys.executable, "-c", PAUSED_CLI, *ARGS, "--out", part, "--coordinator",
+                               f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in (0, 1)]
+    first, t0 = os.path.join(part, "parts", "chunk_000000.csv"), time.time()
+    try:
+        while not os.path.exists(first):
+            assert all(p.poll() is None for p in procs), "a process ended before the first chunk"
+            assert time.time() - t0 < 240, "first chunk never appeared"
+            time.sleep(0.05)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.kill(p.pid, signal.SIGKILL)
+            p.wait(timeout=30)
+    runs = os.path.join(part, "runs.csv")
+    after_kill = os.path.exists(runs)
+    rcs, outs = _two(ARGS + ["--out", part, "--resume"], env)
     assert rcs == [0, 0], [o[1][-2000:] for o in outs]
-    return open(os.path.join(two, "runs.csv")).read(), outs[0][1]
+    return {"runs_after_kill": after_kill, "rcs": rcs, "log": outs[0][1],
+            "rows": open(runs).read() if os.path.exists(runs) else None}
 
 
 def _cli_count() -> int:
@@ -55,10 +84,12 @@ def _cli_count() -> int:
 @pytest.fixture(scope="module")
 def one_process_runs(env, tmp_path_factory):
     """{n: (exit status, stderr, runs.csv)} of ARGS in one process of n = 1 and 2 CPU devices, side by
-    side: the _cli_count() one split by --cpu-devices (no count in XLA_FLAGS), the other by XLA_FLAGS."""
+    side: the _cli_count() one split by --cpu-devices (no count in XLA_FLAGS), the other by XLA_FLAGS,
+    which wins over the --cpu-devices 3 it is given too."""
     base, opt, procs = tmp_path_factory.mktemp("one"), _cli_count(), {}
     for n in (1, 2):
-        extra, flags = (["--cpu-devices", str(n)], "") if n == opt else ([], f"--xla_force_host_platform_device_count={n}")
+        extra, flags = ((["--cpu-devices", str(n)], "") if n == opt else
+                        (["--cpu-devices", "3"], f"--xla_force_host_platform_device_count={n}"))
         procs[n] = subprocess.Popen([sys.executable, "-m", "anfc_jax.cli", *ARGS, "--out", str(base / f"one{n}"),
                                      *extra], env=dict(env, XLA_FLAGS=flags), stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True)
@@ -71,13 +102,14 @@ def one_process_runs(env, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_two_process_compare_equals_one_process(two_process_rows, one_process_runs):
-    """Byte-identical runs.csv: two processes of one CPU device each, one process with two
-    (virtual) devices and one process with one device (fixed-width shards, one program per
-    device: the device count does not change a bit)."""
-    rows, log = two_process_rows
+def test_two_process_compare_equals_one_process(two_process_run, one_process_runs):
+    """Byte-identical runs.csv: two processes of one CPU device each (two_process_run: its
+    first chunk from a fresh start, the rest resumed), one process with two (virtual) devices
+    and one process with one device (fixed-width shards, one program per device: the device
+    count does not change a bit)."""
+    rows, log = two_process_run["rows"], two_process_run["log"]
     assert "2 process(es)" in log
-    assert rows.count("\n") == 1 + 3 * 6
+    assert rows is not None and rows.count("\n") == 1 + 3 * 6
     for n in (2, 1):
         rc, err, one = one_process_runs[n]
         assert rc == 0, err
@@ -112,7 +144,7 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env,
         assert "--cpu-devices" in err[-1] and "integer >= 1 or 'auto'" in err[-1], err
     code = ("import sys, jax; from anfc_jax import distributed as d; d.set_cpu_devices(sys.argv[1]); "
             "print(len(jax.devices()), d.cpu_device_count('auto'))")
-    cases = (("3", "", 3), ("auto", "", None), ("3", "--xla_force_host_platform_device_count=2", 2))
+    cases = (("3", "", 3), ("auto", "", None))  # "3" under a count in XLA_FLAGS: one_process_runs, below
     procs = [subprocess.Popen([sys.executable, "-c", code, value], env=dict(env, XLA_FLAGS=flags),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for value, flags, _ in cases]
     for (value, flags, want), p in zip(cases, procs):  # fresh processes side by side (a started backend stays)
@@ -131,10 +163,12 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env,
         a = build_parser().parse_args(argv)
         assert [d.cpu_devices(a), d.cpu_devices(a, several=True), d.cpu_devices(t)] == ["auto", 1, 1], cmd
     # the compare of one_process_runs split by --cpu-devices (a count other than the default) runs
-    # on that many devices
+    # on that many devices; the other one, given --cpu-devices 3 and a device count in XLA_FLAGS, on
+    # the XLA_FLAGS count
     n = _cli_count()
-    rc, err, _ = one_process_runs[n]
-    assert rc == 0 and f"{n} × cpu device(s)" in err, err[-1000:]
+    for m in (n, 3 - n):
+        rc, err, _ = one_process_runs[m]
+        assert rc == 0 and f"{m} × cpu device(s)" in err, (m, err[-1000:])
 
 
 # The data-parallel tuning step on PID's job: the batch sharding and the collectives are the same for
@@ -215,30 +249,13 @@ def test_two_process_tuning_step_equals_one_process(env, one_device_gradient):
 
 
 @pytest.mark.slow
-def test_killed_two_process_compare_resumes_to_the_same_rows(tmp_path, env, two_process_rows):
-    """Both processes SIGKILLed after the first chunk, then both restarted with --resume: the rows
-    of an uninterrupted run (the stale lock of the dead writer is taken over)."""
-    import signal
-    import time
-
-    from test_compare_batch import PAUSED_CLI
-
-    args = ARGS
-    part = str(tmp_path / "killed")
-    port = _port()
-    procs = [subprocess.Popen([sys.executable, "-c", PAUSED_CLI, *args, "--out", part, "--coordinator",
-                               f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in (0, 1)]
-    first, t0 = os.path.join(part, "parts", "chunk_000000.csv"), time.time()
-    while not os.path.exists(first):
-        assert all(p.poll() is None for p in procs), "a process ended before the first chunk"
-        assert time.time() - t0 < 240, "first chunk never appeared"
-        time.sleep(0.05)
-    for p in procs:
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait(timeout=30)
-    assert not os.path.exists(os.path.join(part, "runs.csv"))
-    rcs, outs = _two(args + ["--out", part, "--resume"], env)
-    assert rcs == [0, 0], [o[1][-2000:] for o in outs]
-    assert "resuming: 1 of 3 chunks already done" in outs[0][1]
-    assert open(os.path.join(part, "runs.csv")).read() == two_process_rows[0]
+def test_killed_two_process_compare_resumes_to_the_same_rows(two_process_run, one_process_runs):
+    """Both processes SIGKILLed after the first chunk, then both restarted with --resume
+    (two_process_run): the rows of an uninterrupted run (one process, one device; the stale
+    lock of the dead writer is taken over)."""
+    assert not two_process_run["runs_after_kill"]
+    assert two_process_run["rcs"] == [0, 0]
+    assert "resuming: 1 of 3 chunks already done" in two_process_run["log"]
+    rc, err, one = one_process_runs[1]
+    assert rc == 0 and one is not None, err[-1000:]
+    assert two_process_run["rows"] == one
