@@ -153,11 +153,6 @@ def jvp_states(fr, D):
     return jax.vmap(lambda t: jax.jvp(fr, (D,), (t,))[1])(T)
 
 
-def _jvp_d(setup):
-    """f(g, D, seg, sc, sp): ``jvp_states`` of the residuals at the global vector g."""
-    return lambda g, D, seg, sc, sp=None: jvp_pl(setup, *_plant_fn(setup.space)(g, sc.offset), D, seg, sc, sp)
-
-
 def reduced(ne: Normal, lam=0.0):
     """(H_red, b_red, solve_d): the Schur complement in g of the (damped) system, and a function
     giving the D step from a g step. Damping: Marquardt, λ·diag of each diagonal block."""
