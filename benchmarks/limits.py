@@ -51,7 +51,7 @@ def variants(p):
     def law(**kw):
         anc = {k: v for k, v in kw.items() if k != "brake"}
         return p.replace(anfc=dataclasses.replace(p.anfc, **kw), anc=dataclasses.replace(p.anc, **anc))
-    printed = law(ref_ff="ctd", adapt_gate=0.0, brake=0.0)
+    printed = law(ref_ff="ctd", adapt_gate=0.0, brake=0.0, inner_floor=0.0)
     return {"ANFC": ("anfc", p), "ANFC ctd": ("anfc", law(ref_ff="ctd")), "ANFC printed": ("anfc", printed),
             "ANC": ("anc", p), "ANC printed": ("anc", printed), "PID": ("pid", p)}
 

@@ -38,6 +38,8 @@ from anfc_jax.sim.params import PIDParams
     ({"sim": {"recovery": 1}}, "sim.recovery must be true or false, got 1"),
     ({"sim": {"gain_form": "fast"}}, "sim.gain_form must be one of ['paper', 'derived'], got 'fast'"),
     ({"sim": {"horizon": 5.0, "transient": 5.0}}, "sim.transient must be in [0, horizon=5.0), got 5.0"),
+    ({"anfc": {"adapt_gate": 0.0}}, "anfc.inner_floor must be 0 where anfc.adapt_gate = 0 (without the adaptation "
+                                   "gate the floor's large-signal law winds the weights up"),
     ({"sim": {"horizon": 4e-4}}, "sim.horizon must be at least one sample h=0.001, got 0.0004"),
     ({"sim": {"ramp": -1.0}}, "sim.ramp must be >= 0 (0 = raw references), got -1.0"),
     ({"anfc": {"k": []}}, "anfc.k must be a number or a list of 4 numbers, got []"),
@@ -308,7 +310,7 @@ def test_random_valid_presets_round_trip_exactly(values, text):
         p = presets.from_dict(d)
     except ValueError as exc:  # only the cross-field checks may reject values each valid on its own
         assert str(exc).startswith(("plant.r must be <= 2/alpha", "sim.transient", "sim.horizon must be at least",
-                                       "sim.horizon must be at most")), exc
+                                       "sim.horizon must be at most", "anfc.inner_floor must be 0 where")), exc
         assume(False)
     q = presets.from_toml(presets.to_toml(p))
     assert q == p

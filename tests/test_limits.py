@@ -28,7 +28,7 @@ def _with(p, **kw):
 
 def _printed(p):
     """The DSC laws as before issue 19: feed-forward through the CTDs, no gate, no braking curve."""
-    return _with(p, ref_ff="ctd", adapt_gate=0.0, brake=0.0)
+    return _with(p, ref_ff="ctd", adapt_gate=0.0, brake=0.0, inner_floor=0.0)
 
 
 # ------------------------------------------------------------------------------- the C³ ramp-in
@@ -176,17 +176,20 @@ def test_brake_gate_and_leak_keep_the_load_on_a_realistic_oscillating_reference(
     (a 13.9 rad sine at 0.33 Hz, nominal plant, 1.5× u_max). Without the two switches, at t ≈ 14.6 s the
     speed surface passes ≈ 0.93·F2 while the braking curve acts, the barrier drive kicks Ŵ1ᵀΦ to ≈ −375 rad/s²
     in ten samples, more than the bounded v2 (≤ (1 − ε)·k2 = 54 rad/s² in `realistic`) can oppose, and the
-    load runs 66 rad ahead with the gate shut; with them it stays within ≈ 1.9 rad (ANC 1.81, PID 1.73)."""
+    load runs 66 rad ahead with the gate shut; with them it stays within ≈ 1.9 rad (ANC 1.81, PID 1.73).
+    The inner floor (on in `default` since) also keeps it alone (measured 1.80 rad without the two switches),
+    so the ablation switches all three off."""
     p = presets.get("realistic")
     cfg = p.sim.replace(horizon=16.0, div_error=np.inf, record=False)
     ref = references.make_ref([13.919271256261013], [1.0 / 0.333428958057318], [1.838440903588519], ramp=1.0)
     e1 = {}
     for on in (0.0, 1.0):
-        law = dataclasses.replace(p.anfc, brake_gate=on, adapt_leak=on)
+        law = dataclasses.replace(p.anfc, brake_gate=on, adapt_leak=on, inner_floor=on)
         r = rollout("anfc", p.replace(anfc=law).params("anfc"), p.plant, ref, p.spec, cfg, sensor=p.sensor_params())
         assert not bool(r.diverged)
         e1[on] = float(r.metrics["max_abs_e1"])
-    assert p.anfc.brake_gate == 1.0 and p.anfc.adapt_leak == 1.0  # on in `default`, so in `realistic`
+    # on in `default`, so in `realistic`
+    assert p.anfc.brake_gate == 1.0 and p.anfc.adapt_leak == 1.0 and p.anfc.inner_floor == 1.0
     assert e1[0.0] > 20.0 and e1[1.0] < 2.5
 
 
@@ -247,7 +250,7 @@ def test_inner_floor_is_the_linear_law_beyond_the_inner_funnels(default):
 
     P = default.params("anfc")
     cfg = default.sim
-    assert cfg.gain_form == "derived" and float(P.phi0[1]) == 0.0 and float(P.inner_floor) == 0.0
+    assert cfg.gain_form == "derived" and float(P.phi0[1]) == 0.0 and float(P.inner_floor) == 1.0  # on in `default`
     eps, k2, F2 = float(P.rec_eps), float(P.k[1]), float(P.phiinf[1])
     m = P.model
     n = P.esn.W_unit.shape[0]
@@ -278,8 +281,8 @@ def test_inner_floor_is_the_linear_law_beyond_the_inner_funnels(default):
     from anfc_jax.sim.rollout import narrow
 
     ref = references.paper_case("case1", default.ramp)
-    assert not narrow(cfg, default.plant, ref, P).inner_floor
-    assert narrow(cfg, default.plant, ref, P._replace(inner_floor=1.0)).inner_floor
+    assert narrow(cfg, default.plant, ref, P).inner_floor
+    assert not narrow(cfg, default.plant, ref, P._replace(inner_floor=0.0)).inner_floor
     assert not narrow(cfg, default.plant, ref, default.params("pid")).inner_floor
     assert narrow(cfg, default.plant, ref).inner_floor  # params unknown (traced): kept
 

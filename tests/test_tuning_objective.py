@@ -120,7 +120,7 @@ def test_static_structure_covers_every_case_of_the_stream():
     assert full.plant_structure == PlantStructure(stribeck=False, backlash="blend", disturbance=True,
                                                   shaft_damping=False)
     assert full.chirp and not full.model_damping  # default: c_s = 0 in [plant] and [model]
-    assert not full.inner_floor  # default: [anfc] inner_floor = 0, the law's floor terms left out
+    assert full.inner_floor  # default: [anfc] inner_floor = 1, the law's floor terms kept
     some = data.training_stream(pre, 0, H, families=("sine", "multisine"), kinds=("nominal", "perturbed"))
     narrow = data.structure(cfg, some)
     assert narrow.plant_structure == PlantStructure(stribeck=False, backlash="smooth", disturbance=False,
@@ -129,6 +129,8 @@ def test_static_structure_covers_every_case_of_the_stream():
     for step in range(5):  # every later batch fits the probed structure
         c = some.batch(step, 4)
         assert rollout.narrow(cfg, c.plants, c.refs, model=pre.model, inner_floor=pre.anfc.inner_floor) == narrow
+    # paper: [anfc] inner_floor = 0, the law's floor terms left out
+    assert not data.structure(cfg, data.training_stream(presets.get("paper"), 0, H)).inner_floor
     damped = data.structure(cfg, data.training_stream(presets.get("heavy"), 0, H))  # c_s > 0 in both tables
     assert damped.plant_structure.shaft_damping and damped.model_damping
 

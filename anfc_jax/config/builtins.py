@@ -78,10 +78,11 @@ def _default() -> Preset:
     # at the limits (docs/derivation.md §4d–4f, issue 19): the exact reference feed-forward, adaptation only
     # inside (1 − ε)·F_i, and beyond F1 the braking curve, which brakes on half of u_max less the reference's own demand; since the
     # realistic-sensor tail (§4f) no adaptation while the curve acts, and the weights forget
-    # with τ = rec_tau where the adaptation gate is closed
+    # with τ = rec_tau where the adaptation gate is closed; beyond (1 − ε)·F_i of surfaces 2-4 at least the
+    # linear law at the nominal gain (inner_floor, §4f: it needs the adaptation gate)
     anfc = DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM, phi0=phi0,
                    phiinf=_PHI_INF, ref_ff="exact", adapt_gate=1.0, brake=0.5,
-                   brake_gate=1.0, adapt_leak=1.0)
+                   brake_gate=1.0, adapt_leak=1.0, inner_floor=1.0)
     model = ModelParams()
     return Preset(
         name="default",

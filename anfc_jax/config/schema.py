@@ -19,7 +19,8 @@ constructors are also the ones for any other command's options):
     check_section(section, obj, where=None) -> obj   every field of a section object (a
                                PlantParams, a SimConfig, ...) and its cross-field checks; ``where``
                                replaces the section in messages ("plant draw 3 (perturbed)")
-    cross_check(section, values, where=None)   r <= 2/alpha, horizon >= h, transient < horizon
+    cross_check(section, values, where=None)   r <= 2/alpha, horizon >= h, transient < horizon,
+                                               anfc: inner_floor = 0 where adapt_gate = 0
     parse_preset(d, base) -> Preset            a TOML dict over the preset ``base`` (its ``base`` key is
                                resolved by ``presets.from_dict``); unknown keys, wrong kinds and ranges raise
     with_values(preset, {path: value}) -> Preset   paths as in check(), entries of vectors
@@ -216,6 +217,10 @@ def cross_check(section: str, v: dict, where: str | None = None) -> None:
     if section == "plant" and v["alpha"] > 0 and v["r"] > 2.0 / v["alpha"] * (1 + 1e-12):
         raise ValueError(f"{w}.r must be <= 2/alpha = {2.0 / v['alpha']:g} (negative stiffness inside the "
                          f"backlash gap otherwise), got {v['r']!r}")
+    if section == "anfc" and v["inner_floor"] > 0 and v["adapt_gate"] == 0:
+        raise ValueError(f"{w}.inner_floor must be 0 where {w}.adapt_gate = 0 (without the adaptation gate the "
+                         f"floor's large-signal law winds the weights up: docs/derivation.md §4f); set "
+                         f"{w}.adapt_gate = 1 or {w}.inner_floor = 0, got inner_floor = {v['inner_floor']!r}")
     if section == "sim":
         n = v["horizon"] / v["h"]
         if not n <= MAX_STEPS:  # also catches an overflow to inf
