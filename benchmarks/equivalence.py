@@ -107,8 +107,10 @@ def compare(commit: str = DEFAULT_COMMIT, horizon: float = 2.0, controllers=("an
     x0 = jnp.zeros(4)
     for ctrl in controllers:
         params, plant = P.params(ctrl), P.plant
-        if hasattr(params, "ff"):  # the original law: the CTD feed-forward, no gate, no braking (issue 19)
-            params = params._replace(ff=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0)
+        if hasattr(params, "ff"):  # the original law: the CTD feed-forward, no gate, no braking, no floor, no
+            # model backlash (issue 19)
+            params = params._replace(ff=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0,
+                                     model=params.model._replace(alpha=0.0))
         for name, ref in refs.items():
             batched = np.ndim(ref.offset) > 0
             ncfg = n_ro.narrow(cfg, plant, ref, params)  # as rollout() runs it

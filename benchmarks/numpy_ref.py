@@ -197,12 +197,20 @@ def dsc_law(p, ups, Phi, W, beta, x, t, xd, h, funnel_on, recovery, gain_form):
     damped = bool(np.any(mdl.c_s != 0))  # the model's shaft damping (left out where 0, as in the JAX loop)
     if damped:
         a2 = a2 - (mdl.c_s / mdl.k) * (x4 - x2)
+    backlash = bool(np.any(mdl.alpha != 0))  # the model's backlash (derivation §4g; left out where 0, as in JAX)
+    if backlash:  # twist y of the linear design -> y + α·tanh(y/w), w = 2/r − α·tanh 1
+        w = 2.0 / mdl.r - mdl.alpha * np.tanh(1.0)
+        y = a2 - x1
+        a2 = x1 + (y + mdl.alpha * np.tanh(y / w))
     e3 = x3 - a2
     v3, _ = surface(2, e3)
     a3 = ups[:, 2] + v3
     e4 = x4 - a3
     v4, g4 = surface(3, e4)
-    u = mdl.J_m * (v4 + ups[:, 3] - W2Phi) + mdl.b_m * x4 + mdl.k * (x3 - x1)
+    tw = x3 - x1
+    if backlash:  # the model's smooth backlash f(Δ) = Δ − α·tanh(rΔ/2)
+        tw = tw - mdl.alpha * np.tanh(0.5 * mdl.r * tw)
+    u = mdl.J_m * (v4 + ups[:, 3] - W2Phi) + mdl.b_m * x4 + mdl.k * tw
     if damped:
         u = u + mdl.c_s * (x4 - x2)
     return (u, np.stack([e1, e2, e3, e4], -1), np.stack([xd, a1, a2, a3], -1), g2, g4,

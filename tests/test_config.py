@@ -38,6 +38,9 @@ from anfc_jax.sim.params import PIDParams
     ({"sim": {"recovery": 1}}, "sim.recovery must be true or false, got 1"),
     ({"sim": {"gain_form": "fast"}}, "sim.gain_form must be one of ['paper', 'derived'], got 'fast'"),
     ({"sim": {"horizon": 5.0, "transient": 5.0}}, "sim.transient must be in [0, horizon=5.0), got 5.0"),
+    ({"model": {"alpha": 0.02, "r": 150.0}}, "model.r must be <= 2/alpha = 100 (negative stiffness inside "
+                                             "the backlash gap otherwise), got 150.0"),
+    ({"model": {"r": 0.0}}, "model.r must be > 0, got 0.0"),
     ({"anfc": {"adapt_gate": 0.0}}, "anfc.inner_floor must be 0 where anfc.adapt_gate = 0 (without the adaptation "
                                    "gate the floor's large-signal law winds the weights up"),
     ({"sim": {"horizon": 4e-4}}, "sim.horizon must be at least one sample h=0.001, got 0.0004"),
@@ -309,7 +312,7 @@ def test_random_valid_presets_round_trip_exactly(values, text):
     try:
         p = presets.from_dict(d)
     except ValueError as exc:  # only the cross-field checks may reject values each valid on its own
-        assert str(exc).startswith(("plant.r must be <= 2/alpha", "sim.transient", "sim.horizon must be at least",
+        assert str(exc).startswith(("plant.r must be <= 2/alpha", "model.r must be <= 2/alpha", "sim.transient", "sim.horizon must be at least",
                                        "sim.horizon must be at most", "anfc.inner_floor must be 0 where")), exc
         assume(False)
     q = presets.from_toml(presets.to_toml(p))

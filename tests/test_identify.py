@@ -68,6 +68,12 @@ def test_recovery_on_a_short_recording(short_recording):
     true_ho = fit.heldout(fit.Eval(pb, plant=p))["fitted_states"]
     for c in ("theta_l", "theta_m"):
         assert res.channels["heldout"]["fitted_states"][c]["rms"] <= 2 * true_ho[c]["rms"]
+    # identified.toml: [model] takes the fit, its backlash too where the model has one (derivation §4g)
+    from anfc_jax.ident import report
+    ip = report.identified_preset(guess, res, "test")
+    assert ip.model.J_m == v["J_m"] and ip.model.k == v["k"] and ip.plant.alpha == v["alpha"]
+    assert guess.model.alpha > 0 and (ip.model.alpha, ip.model.r) == (ip.plant.alpha, ip.plant.r)
+    assert report.identified_preset(guess.replace(model=guess.model._replace(alpha=0.0)), res, "t").model.alpha == 0.0
 
 
 @pytest.fixture(scope="module")

@@ -287,6 +287,65 @@ def test_inner_floor_is_the_linear_law_beyond_the_inner_funnels(default):
     assert narrow(cfg, default.plant, ref).inner_floor  # params unknown (traced): kept
 
 
+def test_model_backlash_is_inverted_in_alpha2_and_cancelled_in_u(default):
+    """One ANFC step by hand (derivation §4g, [model] alpha and r): at rest on a resting reference (e1 = e2 = 0,
+    α1 = v2 = 0) with the CTDs at 0, α2 = x1 + g(y) where y = −(J_l/k)·Ŵ1ᵀΦ is the linear design's twist, so
+    Ŵ1ᵀΦ sets y. Far from the gap (|y| = 0.05 rad ≫ α) the law's twist α2 − x1 transmits y through the model's
+    f(Δ) = Δ − α·tanh(rΔ/2) (f(α2 − x1) = y to 1e-5; without the terms f(y) = y − 0.98·α, 20 % off), and odd
+    in y. With x3 ≠ 0 and Ŵ = 0 the torque differs from the linear law's by k·(f(x3 − x1) − (x3 − x1)) exactly."""
+    from anfc_jax.sim.controllers import Measurement
+    from anfc_jax.sim.controllers.dsc import ANFC, DSCState
+
+    P = default.params("anfc")
+    cfg = default.sim
+    m = P.model
+    alpha, r, k = float(m.alpha), float(m.r), float(m.k)
+    assert alpha == 0.01 and r == 200.0  # on in `default`: the plant's own backlash
+    n = P.esn.W_unit.shape[0]
+    X = jnp.full((n,), 0.5)
+    f = lambda d: d - alpha * np.tanh(0.5 * r * d)  # noqa: E731  the plant's eq. (2), written again
+
+    @jax.jit
+    def step(a, x3, q):  # q = −Ŵ1ᵀΦ
+        W = jnp.stack([-q * X / jnp.sum(X * X), jnp.zeros(n)])
+        meas = Measurement(jnp.asarray(5.0), jnp.stack([0.0, 0.0, x3, 0.0]), jnp.asarray(0.0), jnp.asarray(0.0),
+                           jnp.asarray(30.0), jnp.asarray(0.0))
+        s = DSCState(jnp.zeros((4, 2)), X, W, jnp.zeros(4), jnp.zeros(4))
+        _, u, info = ANFC.step(P._replace(model=m._replace(alpha=a)), s, meas, cfg)
+        return u, info.e
+
+    for y in (0.05, -0.05):
+        q = y * k / float(m.J_l)
+        a2 = -float(step(alpha, 0.0, q)[1][2])  # e3 = x3 − α2 with x3 = 0
+        assert f(a2) == pytest.approx(y, rel=1e-5)
+        assert -float(step(alpha, 0.0, -q)[1][2]) == pytest.approx(-a2, rel=1e-12)
+        lin = -float(step(0.0, 0.0, q)[1][2])
+        assert lin == pytest.approx(y, rel=1e-12) and abs(f(lin) - y) > 0.15 * abs(y)
+    x3 = 0.004  # inside the gap: the model's shaft transmits f(0.004) = 0.00021 rad of the 0.004
+    du = float(step(alpha, x3, 0.0)[0]) - float(step(0.0, x3, 0.0)[0])
+    assert du == pytest.approx(k * (f(x3) - x3), rel=1e-9)
+    # rollout() compiles the terms only where some concrete model alpha is not 0 (`paper`: the print)
+    ref = references.paper_case("case1", default.ramp)
+    assert narrow(cfg, default.plant, ref, P).model_backlash
+    assert not narrow(cfg, default.plant, ref, presets.get("paper").params("anfc")).model_backlash
+
+
+@pytest.mark.slow
+def test_model_backlash_brings_the_4hz_sine_within_2x_the_feedforward_pid(default):
+    """Issue 19's target 2 on the feasible 0.1 rad 4 Hz sine (`benchmarks/limits.py`, exact sensors): with the
+    model's backlash ANFC's max|e1| after 2 s is within 2× the feed-forward PID's (measured 0.000573 against
+    0.000743 rad, over 4 s as over 10 s); without it (model alpha = 0, the law before §4g) 6.2× (0.00459)."""
+    cfg = default.sim.replace(horizon=4.0, record=False)
+    ref = references.sine(0.1, 0.25, ramp=1.0)
+    e = {}
+    for name, ctl, pre in (("bl", "anfc", default), ("lin", "anfc", default.replace(model=default.model._replace(alpha=0.0))),
+                           ("pid", "pid", default)):
+        r = rollout(ctl, pre.params(ctl), pre.plant, ref, pre.spec, cfg)
+        assert not bool(r.diverged)
+        e[name] = float(r.metrics["max_abs_e1_after"])
+    assert e["bl"] <= 2.0 * e["pid"] and e["lin"] > 4.0 * e["pid"], e
+
+
 @pytest.mark.slow
 def test_gate_and_braking_leave_a_nominal_run_bitwise_unchanged(default):
     """Inside (1 − ε)·F_i the gate is exactly 1 (so the leak factor too) and the braking curve is not used

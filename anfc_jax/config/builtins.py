@@ -83,7 +83,8 @@ def _default() -> Preset:
     anfc = DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM, phi0=phi0,
                    phiinf=_PHI_INF, ref_ff="exact", adapt_gate=1.0, brake=0.5,
                    brake_gate=1.0, adapt_leak=1.0, inner_floor=1.0)
-    model = ModelParams()
+    # the model's backlash (§4g): the law inverts the plant's smooth backlash (its α and r)
+    model = ModelParams(alpha=0.01, r=200.0)
     return Preset(
         name="default",
         description="A working set (SPEC §7, constant inner funnels): derived gain form, fast CTDs",

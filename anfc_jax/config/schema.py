@@ -65,6 +65,7 @@ RULES: dict = {
         "chirp": flag(stored=False, doc="derived from the reference by rollout (static structure)"),
         "ctd_m": flag(stored=False, doc="derived from the controller's CTD exponents by rollout (static structure)"),
         "model_damping": flag(stored=False, doc="derived from the controller's model c_s by rollout (static structure)"),
+        "model_backlash": flag(stored=False, doc="derived from the controller's model alpha by rollout (static structure)"),
         "ref_ff": flag(stored=False, doc="derived from the DSC controller's ref_ff by rollout (static structure)"),
         "inner_floor": flag(stored=False, doc="derived from the DSC controller's inner_floor by rollout (static structure)"),
         "demand": flag(stored=False, doc="set by `anfc compare --demand` (over-limit metrics; static structure)"),
@@ -82,7 +83,9 @@ RULES: dict = {
             ("t_step", ">= 0", "s"))},
     },
     ModelParams: {**{f: number("> 0") for f in ("J_m", "J_l", "b_m", "b_l", "k")},
-                  "c_s": number(">= 0", "N·m·s/rad", doc="shaft damping of the model")},
+                  "c_s": number(">= 0", "N·m·s/rad", doc="shaft damping of the model"),
+                  "alpha": number(">= 0", "rad", note="the backlash half-gap the DSC laws invert; 0 = none, the paper's model"),
+                  "r": number("> 0", "1/rad", doc="shape of the model's smooth backlash, as plant.r")},
     PIDParams: {
         "kp": number(">= 0", "N·m/rad"),
         "ki": number(">= 0", "N·m/(rad·s)"),
@@ -214,7 +217,7 @@ def section_values(preset: Preset, section: str) -> dict:
 def cross_check(section: str, v: dict, where: str | None = None) -> None:
     """The checks that involve two fields of one table (``v``: its checked values)."""
     w = where or section
-    if section == "plant" and v["alpha"] > 0 and v["r"] > 2.0 / v["alpha"] * (1 + 1e-12):
+    if section in ("plant", "model") and v["alpha"] > 0 and v["r"] > 2.0 / v["alpha"] * (1 + 1e-12):
         raise ValueError(f"{w}.r must be <= 2/alpha = {2.0 / v['alpha']:g} (negative stiffness inside the "
                          f"backlash gap otherwise), got {v['r']!r}")
     if section == "anfc" and v["inner_floor"] > 0 and v["adapt_gate"] == 0:

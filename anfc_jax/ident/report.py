@@ -13,7 +13,8 @@ from . import fit, model
 
 def identified_preset(preset, res: fit.FitResult, source: str):
     """``preset`` with ``[plant]`` set to the fitted fields (r keeping the backlash's shape, F_s its
-    Stribeck ratio) and ``[model]`` to the fitted J_m, J_l, b_m, b_l, k, c_s; validated."""
+    Stribeck ratio) and ``[model]`` to the fitted J_m, J_l, b_m, b_l, k, c_s, and to the fitted backlash α, r
+    where the preset's model has one (model alpha > 0: the DSC laws invert it, derivation §4g); validated."""
     pl = preset.plant
     v = {f: float(res.values[f]) for f in res.names}
     kw = dict(v)
@@ -28,6 +29,8 @@ def identified_preset(preset, res: fit.FitResult, source: str):
             kw[f"Fs_{side}"] = ratio * v[fc]
     plant = pl._replace(**kw)
     mdl = preset.model._replace(**{f: v[f] for f in model.MODEL_FIELDS if f in v})
+    if "alpha" in v and float(getattr(mdl, "alpha", 0.0)) > 0:
+        mdl = mdl._replace(alpha=float(plant.alpha), r=float(plant.r))
     out = preset.replace(name=f"{preset.name}-identified",
                          description=f"{preset.name} with [plant] and [model] identified from {source} by anfc identify",
                          plant=plant, model=mdl)

@@ -55,6 +55,8 @@ class ModelParams(NamedTuple):
     b_l: float = 0.2  # N·m·s/rad
     k: float = 1000.0  # N·m/rad
     c_s: float = 0.0  # N·m·s/rad, shaft damping (0: the paper's model)
+    alpha: float = 0.0  # rad, the backlash half-gap the law inverts (derivation §4g; 0: none, the paper's model)
+    r: float = 200.0  # 1/rad, the shape of that smooth backlash f(Δ) = Δ − α·tanh(rΔ/2), as in [plant]
 
 
 class ESNParams(NamedTuple):
@@ -160,6 +162,8 @@ class SimConfig:
     # narrows it from concrete DSC params); None: m is read from the params (traced, differentiable)
     model_damping: bool = True  # the DSC law has the [model] c_s terms (rollout() drops them when every
     # concrete model c_s is 0; traced values keep them, and c_s = 0 then adds an exact 0)
+    model_backlash: bool = True  # the DSC law has the [model] backlash terms (§4g; rollout() drops them when
+    # every concrete model alpha is 0: the program before the field existed)
     ref_ff: Optional[str] = None  # "ctd" or "exact": the DSC law's reference feed-forward known in every run
     # (rollout() narrows it from concrete params.ff); None: read from params.ff (traced, both terms compiled)
     inner_floor: bool = True  # the DSC law has the inner_floor terms (§4f; rollout() drops them when every

@@ -254,7 +254,8 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inn
     to a few ulp); a DSC model (``params.model``, or ``model`` where the params will be traced,
     as in the tuner) with c_s = 0 in every run leaves the law's damping terms out: the program
     before c_s existed (with them and c_s = 0 the law differs by an ulp now and then, since the
-    compiler contracts the other terms differently). Traced values (inside jit, vmap or grad)
+    compiler contracts the other terms differently); likewise its backlash (model alpha = 0 in every
+    run: the law's backlash terms left out, derivation §4g). Traced values (inside jit, vmap or grad)
     keep the generic structure; a structure already narrowed is kept. The DSC law's ``inner_floor``
     terms are left out where every concrete ``params.inner_floor`` (or ``inner_floor``, where the
     params will be traced) is 0, and for params without the field (PID)."""
@@ -263,6 +264,8 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inn
     mdl = getattr(params, "model", None) if model is None else model
     if cfg.model_damping and _all_equal(getattr(mdl, "c_s", None), 0.0):
         cfg = cfg.replace(model_damping=False)
+    if cfg.model_backlash and _all_equal(getattr(mdl, "alpha", None), 0.0):
+        cfg = cfg.replace(model_backlash=False)
     if cfg.chirp and _all_equal(ref.chirp_amp, 0.0):
         cfg = cfg.replace(chirp=False)
     if cfg.ctd_m is None and _all_equal(getattr(params, "m", None), ctd_mod.SQRT_CHAIN_M):

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 from .. import ctd, esn, funnel
 from ..params import DSCParams, SimConfig
-from ..plant import unstack
+from ..plant import smooth_backlash, unstack
 from .base import Controller, Info, Measurement
 
 
@@ -29,6 +29,15 @@ class _Law(NamedTuple):
     beta: Any  # (4,)
     c: Any  # (4,) 1/s, small-signal gain of each surface (decay rate of χ_i)
     gate: Any  # (2,) the §4d gate of the drives of Ŵ1 and Ŵ2 (1 inside (1 − ε)·F_i; its leak is 1 − gate, §4f)
+
+
+def backlash_inverse(y, alpha, r):
+    """The twist Δ at which the model's smooth backlash f(Δ) = Δ − α·tanh(rΔ/2) transmits the linear
+    design's twist y, approximately (derivation §4g): Δ = y + α·tanh(y/w), exact as |y| → ∞ (f → Δ − α·sign Δ),
+    crossing the gap over |y| ≲ w = f(2/r) = 2/r − α·tanh 1, the twist f transmits where it leaves the gap
+    (w > 0 for every r <= 2/α). One tanh: smooth, so α2 stays differentiable and its CTD sees no jump."""
+    w = 2.0 / r - alpha * jnp.tanh(1.0)
+    return y + alpha * jnp.tanh(y / w)
 
 
 def ff_mode(p: DSCParams, cfg: SimConfig) -> str:
@@ -129,12 +138,15 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
     a2 = x1 + (mdl.J_l / mdl.k) * (v2 + dup2 - esn.dot(W[0], Phi)) + (mdl.b_l / mdl.k) * x2
     if cfg.model_damping:  # the model's shaft damping (static: rollout() drops it where every c_s is 0)
         a2 = a2 - (mdl.c_s / mdl.k) * (x4 - x2)
+    if cfg.model_backlash:  # the model's backlash (§4g; static: rollout() drops it where every model alpha is 0)
+        a2 = x1 + backlash_inverse(a2 - x1, mdl.alpha, mdl.r)
     e3 = x3 - a2
     v3, _ = surface(2, e3)
     a3 = ups[2] + v3
     e4 = x4 - a3
     v4, g4 = surface(3, e4)
-    u = mdl.J_m * (v4 + ups[3] - esn.dot(W[1], Phi)) + mdl.b_m * x4 + mdl.k * (x3 - x1)
+    twist = smooth_backlash(x3 - x1, mdl.alpha, mdl.r) if cfg.model_backlash else x3 - x1
+    u = mdl.J_m * (v4 + ups[3] - esn.dot(W[1], Phi)) + mdl.b_m * x4 + mdl.k * twist
     if cfg.model_damping:
         u = u + mdl.c_s * (x4 - x2)
     return _Law(u, jnp.stack([e1, e2, e3, e4]), jnp.stack([meas.xd, in2, a2, a3]), g2, g4,
