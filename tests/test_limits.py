@@ -296,11 +296,12 @@ def test_model_backlash_is_inverted_in_alpha2_and_cancelled_in_u(default):
     from anfc_jax.sim.controllers import Measurement
     from anfc_jax.sim.controllers.dsc import ANFC, DSCState
 
+    assert default.model.alpha == 0.0  # off in every built-in preset (an opt-in switch)
     P = default.params("anfc")
     cfg = default.sim
-    m = P.model
+    m = P.model._replace(alpha=float(default.plant.alpha), r=float(default.plant.r))  # the plant's own
     alpha, r, k = float(m.alpha), float(m.r), float(m.k)
-    assert alpha == 0.01 and r == 200.0  # on in `default`: the plant's own backlash
+    assert alpha == 0.01 and r == 200.0
     n = P.esn.W_unit.shape[0]
     X = jnp.full((n,), 0.5)
     f = lambda d: d - alpha * np.tanh(0.5 * r * d)  # noqa: E731  the plant's eq. (2), written again
@@ -326,20 +327,20 @@ def test_model_backlash_is_inverted_in_alpha2_and_cancelled_in_u(default):
     assert du == pytest.approx(k * (f(x3) - x3), rel=1e-9)
     # rollout() compiles the terms only where some concrete model alpha is not 0 (`paper`: the print)
     ref = references.paper_case("case1", default.ramp)
-    assert narrow(cfg, default.plant, ref, P).model_backlash
-    assert not narrow(cfg, default.plant, ref, presets.get("paper").params("anfc")).model_backlash
+    assert narrow(cfg, default.plant, ref, P._replace(model=m)).model_backlash
+    assert not narrow(cfg, default.plant, ref, P).model_backlash
 
 
 @pytest.mark.slow
 def test_model_backlash_brings_the_4hz_sine_within_2x_the_feedforward_pid(default):
     """Issue 19's target 2 on the feasible 0.1 rad 4 Hz sine (`benchmarks/limits.py`, exact sensors): with the
-    model's backlash ANFC's max|e1| after 2 s is within 2× the feed-forward PID's (measured 0.000573 against
+    model's backlash ([model] alpha, r = the plant's) ANFC's max|e1| after 2 s is within 2× the feed-forward PID's (measured 0.000573 against
     0.000743 rad, over 4 s as over 10 s); without it (model alpha = 0, the law before §4g) 6.2× (0.00459)."""
     cfg = default.sim.replace(horizon=4.0, record=False)
     ref = references.sine(0.1, 0.25, ramp=1.0)
     e = {}
-    for name, ctl, pre in (("bl", "anfc", default), ("lin", "anfc", default.replace(model=default.model._replace(alpha=0.0))),
-                           ("pid", "pid", default)):
+    bl = default.replace(model=default.model._replace(alpha=default.plant.alpha, r=default.plant.r))
+    for name, ctl, pre in (("bl", "anfc", bl), ("lin", "anfc", default), ("pid", "pid", default)):
         r = rollout(ctl, pre.params(ctl), pre.plant, ref, pre.spec, cfg)
         assert not bool(r.diverged)
         e[name] = float(r.metrics["max_abs_e1_after"])

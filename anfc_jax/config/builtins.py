@@ -83,8 +83,7 @@ def _default() -> Preset:
     anfc = DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM, phi0=phi0,
                    phiinf=_PHI_INF, ref_ff="exact", adapt_gate=1.0, brake=0.5,
                    brake_gate=1.0, adapt_leak=1.0, inner_floor=1.0)
-    # the model's backlash (§4g): the law inverts the plant's smooth backlash (its α and r)
-    model = ModelParams(alpha=0.01, r=200.0)
+    model = ModelParams()  # [model] alpha = 0: no model backlash (an opt-in switch, derivation §4g)
     return Preset(
         name="default",
         description="A working set (SPEC §7, constant inner funnels): derived gain form, fast CTDs",
@@ -149,7 +148,9 @@ def _servo(name: str):
     def build() -> Preset:
         base = _default()
         pl = PlantParams(**plant)
-        model = ModelParams(**{f: plant[f] for f in ModelParams._fields})
+        # model = plant, but without the model's backlash (alpha = 0, an opt-in switch: derivation §4g); its r is
+        # the plant's, the shape to use where a user sets [model] alpha
+        model = ModelParams(**{f: plant[f] for f in ModelParams._fields if f != "alpha"})
         return base.replace(name=name, description=desc, plant=pl, model=model,
                             sim=base.sim.replace(substeps=substeps))
     return build
