@@ -387,7 +387,8 @@ def test_plant_structure_drops_only_zero_terms_bitwise(default, loop_cfg):
     for pl in (default.plant, default.plant._replace(deadzone=1.0, dl_amp=0.5, dl_freq=2.0, Fs_m=0.3, c_s=0.2)):
         narrowed = rollout("anfc", default.params("anfc"), pl, ref, default.spec, cfg)
         # generic plant and reference structure; the CTD exponent static in both (compared below)
-        generic = make_rollout("anfc", cfg.replace(ctd_m=0.5, model_damping=False, ref_ff=narrowed_ff))(
+        generic = make_rollout("anfc", cfg.replace(ctd_m=0.5, model_damping=False, model_backlash=False,
+                                                   ref_ff=narrowed_ff))(
             default.params("anfc"), pl, trimmed, default.spec, jnp.zeros(4), None)
         for a, b in zip(jax.tree_util.tree_leaves(narrowed.record), jax.tree_util.tree_leaves(generic.record)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

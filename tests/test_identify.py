@@ -72,8 +72,9 @@ def test_recovery_on_a_short_recording(short_recording):
     from anfc_jax.ident import report
     ip = report.identified_preset(guess, res, "test")
     assert ip.model.J_m == v["J_m"] and ip.model.k == v["k"] and ip.plant.alpha == v["alpha"]
-    assert guess.model.alpha > 0 and (ip.model.alpha, ip.model.r) == (ip.plant.alpha, ip.plant.r)
-    assert report.identified_preset(guess.replace(model=guess.model._replace(alpha=0.0)), res, "t").model.alpha == 0.0
+    assert guess.model.alpha == 0.0 and ip.model.alpha == 0.0  # off in the guess: stays off
+    on = report.identified_preset(guess.replace(model=guess.model._replace(alpha=float(guess.plant.alpha))), res, "t")
+    assert (on.model.alpha, on.model.r) == (on.plant.alpha, on.plant.r) == (ip.plant.alpha, ip.plant.r)
 
 
 @pytest.fixture(scope="module")

@@ -151,7 +151,9 @@ def test_servo_presets_have_a_lightly_damped_shaft_in_plant_and_model(name):
     for m in (p.plant, p.model):
         zeta = m.c_s / (2.0 * math.sqrt(m.k * m.J_m * m.J_l / (m.J_m + m.J_l)))
         assert 0.018 <= zeta <= 0.022, zeta
-    assert all(getattr(p.model, f) == getattr(p.plant, f) for f in ModelParams._fields)  # model = plant
+    # model = plant, but for the model's backlash (an opt-in switch, off: alpha = 0; its shape r the plant's)
+    assert all(getattr(p.model, f) == getattr(p.plant, f) for f in ModelParams._fields if f != "alpha")
+    assert p.model.alpha == 0.0 and p.plant.alpha > 0
 
 
 def test_paper_presets_have_no_shaft_damping():
