@@ -16,7 +16,8 @@ SHORT = {"horizon": 0.03, "transient": 0.01}  # s: the point is the validation a
 BASE = presets.to_dict(presets.get("default"))
 SECTIONS = [s for s, v in BASE.items() if isinstance(v, dict)]
 # a bad value of a field that a cross-field rule reads may be reported as the rule's other field
-RELATED = {"plant.alpha": ("plant.r",), "sim.h": ("sim.horizon",), "sim.horizon": ("sim.transient",)}
+RELATED = {"plant.alpha": ("plant.r",), "model.alpha": ("model.r",), "anfc.adapt_gate": ("anfc.inner_floor",),
+           "sim.h": ("sim.horizon",), "sim.horizon": ("sim.transient",)}
 FUNNEL = "initial error e"  # a valid value that makes the start infeasible (sim.ramp = 0: raw reference)
 
 # hostile replacements of one value
