@@ -332,12 +332,12 @@ def test_model_backlash_is_inverted_in_alpha2_and_cancelled_in_u(default):
 
 
 @pytest.mark.slow
-def test_model_backlash_brings_the_4hz_sine_within_2x_the_feedforward_pid(default, loop_cfg):
+def test_model_backlash_brings_the_4hz_sine_within_2x_the_feedforward_pid(default):
     """Issue 19's target 2 on the feasible 0.1 rad 4 Hz sine (`benchmarks/limits.py`, exact sensors): with the
     model's backlash ([model] alpha, r = the plant's) ANFC's max|e1| after 2 s is within 2× the feed-forward PID's (measured 0.000573 against
     0.000743 rad, over LOOP_HORIZON = 3 s as over 10 s); without it (model alpha = 0, the law before §4g) 6.2×
     (0.00459). The closed-loop tests' SimConfig: the runs without the switch share their programs."""
-    cfg = loop_cfg
+    cfg = default.sim.replace(horizon=3.0)  # conftest's loop_cfg (LOOP_HORIZON), which this module's `default` can't request
     ref = references.sine(0.1, 0.25, ramp=1.0)
     e = {}
     bl = default.replace(model=default.model._replace(alpha=default.plant.alpha, r=default.plant.r))
