@@ -28,11 +28,10 @@ def _sim(preset, T, controller="anfc", **kw):
     parameter), as ``rollout()`` / ``batch_rollout()`` and the batch engine run it."""
     from anfc_jax.sim.rollout import narrow
     from common import sine_batch
-    cfg = narrow(preset.sim.replace(horizon=T * preset.sim.h, record=False, **kw), preset.plant, sine_batch(1, preset.ramp),
-                 preset.params(controller) if controller else None)
-    if controller is None and float(preset.model.alpha) == 0.0:  # params traced: the model's backlash terms,
-        cfg = cfg.replace(model_backlash=False)  # off in the preset, left out as the tuner does (derivation §4g)
-    return cfg
+    # model=: where the params are traced (controller None), the preset's model still decides the law's c_s and
+    # backlash terms, as in the tuner
+    return narrow(preset.sim.replace(horizon=T * preset.sim.h, record=False, **kw), preset.plant, sine_batch(1, preset.ramp),
+                  preset.params(controller) if controller else None, model=preset.model)
 
 
 def _forward_fn(controller, cfg):

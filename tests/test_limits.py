@@ -177,8 +177,8 @@ def test_brake_gate_and_leak_keep_the_load_on_a_realistic_oscillating_reference(
     speed surface passes ≈ 0.93·F2 while the braking curve acts, the barrier drive kicks Ŵ1ᵀΦ to ≈ −375 rad/s²
     in ten samples, more than the bounded v2 (≤ (1 − ε)·k2 = 54 rad/s² in `realistic`) can oppose, and the
     load runs 66 rad ahead with the gate shut; with them it stays within ≈ 1.9 rad (ANC 1.81, PID 1.73).
-    The inner floor (on in `default` since) also keeps it alone (measured 1.80 rad without the two switches),
-    so the ablation switches all three off."""
+    The inner floor (on in `default` since issue 19's later pass) also keeps it alone (measured 1.80 rad without
+    the two switches), so the ablation switches all three off."""
     p = presets.get("realistic")
     cfg = p.sim.replace(horizon=16.0, div_error=np.inf, record=False)
     ref = references.make_ref([13.919271256261013], [1.0 / 0.333428958057318], [1.838440903588519], ramp=1.0)
@@ -334,10 +334,12 @@ def test_model_backlash_is_inverted_in_alpha2_and_cancelled_in_u(default):
 @pytest.mark.slow
 def test_model_backlash_brings_the_4hz_sine_within_2x_the_feedforward_pid(default):
     """Issue 19's target 2 on the feasible 0.1 rad 4 Hz sine (`benchmarks/limits.py`, exact sensors): with the
-    model's backlash ([model] alpha, r = the plant's) ANFC's max|e1| after 2 s is within 2× the feed-forward PID's (measured 0.000573 against
-    0.000743 rad, over LOOP_HORIZON = 3 s as over 10 s); without it (model alpha = 0, the law before §4g) 6.2×
-    (0.00459). The closed-loop tests' SimConfig: the runs without the switch share their programs."""
-    cfg = default.sim.replace(horizon=3.0)  # conftest's loop_cfg (LOOP_HORIZON), which this module's `default` can't request
+    model's backlash ([model] alpha, r = the plant's) ANFC's max|e1| after 2 s is within 2× the feed-forward
+    PID's (measured 0.000573 against 0.000743 rad, over LOOP_HORIZON = 3 s as over 10 s); without it (model
+    alpha = 0, the law before §4g) 6.2× (0.00459). The closed-loop tests' SimConfig: the runs without the
+    switch share their programs."""
+    # conftest's loop_cfg (LOOP_HORIZON), which this module's module-scoped `default` cannot request
+    cfg = default.sim.replace(horizon=3.0)
     ref = references.sine(0.1, 0.25, ramp=1.0)
     e = {}
     bl = default.replace(model=default.model._replace(alpha=default.plant.alpha, r=default.plant.r))

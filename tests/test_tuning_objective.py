@@ -121,6 +121,7 @@ def test_static_structure_covers_every_case_of_the_stream():
                                                   shaft_damping=False)
     assert full.chirp and not full.model_damping  # default: c_s = 0 in [plant] and [model]
     assert full.inner_floor  # default: [anfc] inner_floor = 1, the law's floor terms kept
+    assert not full.model_backlash  # default: [model] alpha = 0, the law's backlash terms left out (§4g)
     some = data.training_stream(pre, 0, H, families=("sine", "multisine"), kinds=("nominal", "perturbed"))
     narrow = data.structure(cfg, some)
     assert narrow.plant_structure == PlantStructure(stribeck=False, backlash="smooth", disturbance=False,

@@ -29,7 +29,7 @@ def identified_preset(preset, res: fit.FitResult, source: str):
             kw[f"Fs_{side}"] = ratio * v[fc]
     plant = pl._replace(**kw)
     mdl = preset.model._replace(**{f: v[f] for f in model.MODEL_FIELDS if f in v})
-    if "alpha" in v and float(getattr(mdl, "alpha", 0.0)) > 0:
+    if "alpha" in v and mdl.alpha > 0:
         mdl = mdl._replace(alpha=float(plant.alpha), r=float(plant.r))
     out = preset.replace(name=f"{preset.name}-identified",
                          description=f"{preset.name} with [plant] and [model] identified from {source} by anfc identify",
