@@ -32,6 +32,19 @@ class Out(NamedTuple):
     e: np.ndarray | None  # (T, B, 4) error surfaces
 
 
+# the DSC law of SPEC §4 as printed: the switches added since (saturation compensation, exact reference
+# feed-forward, adaptation gate, braking curve, inner floor; derivation §4b-4f) off. numpy_ref implements
+# that law; the model's c_s and backlash (§4g) it mirrors.
+PRINTED_LAW = {"aw": 0.0, "ff": 0.0, "adapt_gate": 0.0, "brake": 0.0, "inner_floor": 0.0}
+
+
+def implemented_law(params):
+    """``params`` (the project's DSCParams) with the switches numpy_ref does not implement off; PID as it is."""
+    if not hasattr(params, "ff"):
+        return params
+    return params._replace(**PRINTED_LAW)
+
+
 def to_numpy(tree, dtype=np.float64):
     """NamedTuple of numbers/arrays (nested) -> same NamedTuple of NumPy arrays of dtype."""
     if hasattr(tree, "_fields"):

@@ -216,7 +216,7 @@ def worker_check(cfg, dtype):
     cases = [("paper cases", paper)] + ([("8 random sines", sine_batch(8, preset.ramp, seed=1))] if cfg.get("random", True) else [])
     for name, ref in cases:
         for controller in ("anfc", "anc"):
-            p = preset.params(controller)
+            p = nr.implemented_law(preset.params(controller))  # the law numpy_ref implements (both sides)
             r = batch_rollout(controller, sim, p, preset.plant, ref, preset.spec, axes=(None, None, 0, None))
             # the NumPy loop with every term (independent of the narrowing), and narrowed as timed
             for numpy_loop, kw in (("generic", {}), ("narrowed", _numpy_structure(narrowed))):

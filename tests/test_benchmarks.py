@@ -19,8 +19,8 @@ pytestmark = pytest.mark.slow
 
 def _printed(params):
     """The DSC law numpy_ref implements: no saturation compensation (derivation §4b), the CTD reference
-    feed-forward, no adaptation gate and no braking curve (§4d–4f; `default` has them since issue 19)."""
-    return params._replace(aw=0.0, ff=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0)
+    feed-forward, no adaptation gate, braking curve or inner floor (§4d–4f; `default` has them since issue 19)."""
+    return nr.implemented_law(params)
 
 
 @pytest.mark.parametrize("controller", ["anfc", "anc"])
