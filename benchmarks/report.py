@@ -26,18 +26,34 @@ def _ideal(recs):
     return [r for r in recs if r.get("sensor", "ideal") == "ideal"]
 
 
+def _law(r):
+    """The DSC law a record ran: "default" (the preset's, as users run it) or "printed" (the law
+    numpy_ref implements, ``numpy_ref.implemented_law``); records written before the field: the
+    JAX ones ran the default law, the NumPy ones the printed law (all numpy_ref implements)."""
+    return r.get("law", "printed" if r.get("section") == "numpy" else "default")
+
+
 def summarise(recs):
-    """Ratios and targets computed from the records."""
+    """Ratios and targets computed from the records.
+
+    JAX over NumPy is the same work only where the JAX record ran the printed law (``law`` =
+    "printed", the law numpy_ref implements): the targets over NumPy are taken from those records
+    (``same_work``); the default law's ratio is reported beside them, without a target. Every other
+    target reads the default law's forward records (what users run)."""
     s = {"ratios_jax_over_numpy": [], "targets": {}}
     real = [r for r in _find(recs, section="forward", controller="anfc", dtype="float32", batch=4096)
-            if r.get("sensor", "ideal") != "ideal"]
+            if r.get("sensor", "ideal") != "ideal" and _law(r) == "default"]
     recs = _ideal(recs)
+    printed = [r for r in recs if r.get("section") == "forward" and _law(r) == "printed"]
+    recs = [r for r in recs if r.get("section") != "forward" or _law(r) == "default"]
     for dtype in ("float64", "float32"):
         loop = _find(recs, section="numpy", impl="numpy-loop", dtype=dtype)
-        for r in _find(recs, section="forward", controller="anfc", dtype=dtype):
+        for r in _find(recs + printed, section="forward", controller="anfc", dtype=dtype):
             vec = _find(recs, section="numpy", impl="numpy-vectorised", dtype=dtype, batch=r["batch"])
             s["ratios_jax_over_numpy"].append({
-                "dtype": dtype, "batch": r["batch"], "jax_steps_per_second": r["steps_per_second"],
+                "dtype": dtype, "batch": r["batch"], "law": _law(r), "same_work": _law(r) == "printed",
+                "jax_steps_per_second": r["steps_per_second"],
+                "numpy_vectorised_steps_per_second": vec[0]["steps_per_second"] if vec else None,
                 "over_numpy_loop": r["steps_per_second"] / loop[0]["steps_per_second"] if loop else None,
                 "over_numpy_vectorised": r["steps_per_second"] / vec[0]["steps_per_second"] if vec else None})
     t = s["targets"]
@@ -59,13 +75,20 @@ def summarise(recs):
         t["anfc_f32_B4096_steps_per_second_best_devices"] = {"target": 1e7, "value": best["steps_per_second"],
                                                               "devices": best["devices"], "hit": best["steps_per_second"] >= 1e7}
     for ratio in s["ratios_jax_over_numpy"]:
-        if ratio["batch"] == 4096 and ratio["dtype"] == "float64":
+        if ratio["batch"] != 4096 or ratio["dtype"] != "float64":
+            continue
+        at = {"law": ratio["law"], "jax_steps_per_second": ratio["jax_steps_per_second"],
+              "numpy_vectorised_steps_per_second": ratio["numpy_vectorised_steps_per_second"]}
+        if ratio["same_work"]:  # the targets: JAX and NumPy on the same (printed) law
             if ratio["over_numpy_loop"] is not None:
-                t["over_numpy_loop_B4096_f64"] = {"target": 100, "value": ratio["over_numpy_loop"],
-                                                  "hit": ratio["over_numpy_loop"] >= 100}
+                t["over_numpy_loop_B4096_f64_same_work"] = {"target": 100, "value": ratio["over_numpy_loop"], **at,
+                                                            "hit": ratio["over_numpy_loop"] >= 100}
             if ratio["over_numpy_vectorised"] is not None:
-                t["over_numpy_vectorised_B4096_f64"] = {"target": 5, "value": ratio["over_numpy_vectorised"],
-                                                        "hit": ratio["over_numpy_vectorised"] >= 5}
+                t["over_numpy_vectorised_B4096_f64_same_work"] = {"target": 5, "value": ratio["over_numpy_vectorised"],
+                                                                  **at, "hit": ratio["over_numpy_vectorised"] >= 5}
+        elif ratio["over_numpy_vectorised"] is not None:  # the default law (more work than NumPy's): no target
+            t["default_law_over_numpy_vectorised_B4096_f64"] = {"target": None, "value": ratio["over_numpy_vectorised"],
+                                                                 **at, "hit": None}
     g = [r for r in _find(recs, section="grad", kind="value_and_grad", remat=True) if r.get("grad_over_forward")]
     if g:
         big = max(g, key=lambda r: r["steps"])
@@ -172,15 +195,19 @@ def table(env, recs, summary) -> str:
             L.append(f"| {r['section']} | ERROR: {r['error']} ({r.get('dtype')}) |")
         elif r.get("section") in ("forward", "numpy", "reservoir", "devices", "original"):
             sensor = "" if r.get("sensor", "ideal") == "ideal" else f" ({r['sensor']} sensor)"
+            sensor += " (printed law)" if r.get("law") == "printed" else ""
             L.append(f"| {r['section']} | {r['impl']} | {r['controller']}{sensor} | {r['dtype']} | {r['batch']} | {r['steps']} | "
                      f"{r['reservoir_size']} | {r['devices']} | {_fmt(r['seconds'], '.3f')} | {_fmt(r['steps_per_second'])} | "
                      f"{_fmt(r.get('compile_seconds'), '.1f')} |")
     ratios = summary["ratios_jax_over_numpy"]
     if ratios:
-        L += ["", "| dtype | B | JAX ANFC steps/s | JAX / NumPy loop | JAX / NumPy vectorised |", "|---|---:|---:|---:|---:|"]
+        L += ["", "| dtype | B | JAX law | JAX ANFC steps/s | JAX / NumPy loop | JAX / NumPy vectorised |",
+              "|---|---:|---|---:|---:|---:|"]
         for q in ratios:
-            L.append(f"| {q['dtype']} | {q['batch']} | {_fmt(q['jax_steps_per_second'])} | {_fmt(q['over_numpy_loop'], '.0f')} | "
-                     f"{_fmt(q['over_numpy_vectorised'], '.1f')} |")
+            law = q.get("law", "default")
+            law = "printed (same work as NumPy)" if law == "printed" else law + " (more work than NumPy)"
+            L.append(f"| {q['dtype']} | {q['batch']} | {law} | {_fmt(q['jax_steps_per_second'])} | "
+                     f"{_fmt(q['over_numpy_loop'], '.0f')} | {_fmt(q['over_numpy_vectorised'], '.1f')} |")
     ops = _find(recs, section="ops")
     if ops:
         L += ["", "| op (ns per element, 4096) | dtype | XLA:CPU | XLA:CPU one core, throughput | NumPy |", "|---|---|---:|---:|---:|"]

@@ -8,8 +8,10 @@ peak-memory reading) and returns one record per measurement; this script prints 
 and writes {"environment", "records", "summary"} to FILE.json. Sections:
 
 - check:     the NumPy reference agrees with the JAX rollout (float64, both paper cases)
-- forward:   closed-loop steps/s of ANFC, ANC, PID over batch sizes, float32 and float64
-- numpy:     the NumPy loop per run and vectorised over the batch
+- forward:   closed-loop steps/s of ANFC, ANC, PID over batch sizes, float32 and float64, on the
+             preset's law (``law = "default"``) and, for the ratios over NumPy, on the law numpy_ref
+             implements (``law = "printed"``: ``numpy_ref.implemented_law``, narrowed: the same work)
+- numpy:     the NumPy loop per run and vectorised over the batch (the printed law)
 - grad:      value_and_grad time over forward time and peak memory against T, ± remat
 - grad_tuning: the same for the loss anfc-tune optimises (tuning.problem._value_and_grad over
              _value; default job: preset default, ANFC, its parameter space, CLI segment/truncate)
@@ -62,7 +64,10 @@ FULL = {
                          {"dtype": "float32", "controllers": ["anfc"], "batches": [512]},
                          {"dtype": "float32", "controllers": ["anfc"], "batches": [4096], "sensor": "realistic"},
                          {"dtype": "float64", "controllers": ["anfc"], "batches": [1, 16, 256, 512, 4096, 16384]},
-                         {"dtype": "float64", "controllers": ["anc", "pid"], "batches": [1, 256, 4096]}],
+                         {"dtype": "float64", "controllers": ["anc", "pid"], "batches": [1, 256, 4096]},
+                         # the law numpy_ref implements (the same work as the numpy section): the ratios' JAX side
+                         {"dtype": "float64", "controllers": ["anfc"], "batches": [256, 4096, 16384], "law": "printed"},
+                         {"dtype": "float32", "controllers": ["anfc"], "batches": [4096], "law": "printed"}],
                 "steps": 10_000},
     # NumPy: per-step cost does not depend on T, so fewer steps are timed (the records say how many)
     "numpy": {"batches": [1, 16, 256, 4096, 16384], "steps": 300, "loop_runs": 2, "loop_steps": 500,
@@ -89,7 +94,8 @@ FULL = {
 QUICK = {
     "forward": {"runs": [{"dtype": "float32", "controllers": ["anfc", "pid"], "batches": [1, 4096]},
                          {"dtype": "float32", "controllers": ["anfc"], "batches": [4096], "sensor": "realistic"},
-                         {"dtype": "float64", "controllers": ["anfc"], "batches": [1, 4096]}], "steps": 1000},
+                         {"dtype": "float64", "controllers": ["anfc"], "batches": [1, 4096]},
+                         {"dtype": "float64", "controllers": ["anfc"], "batches": [4096], "law": "printed"}], "steps": 1000},
     "numpy": {"batches": [1, 4096], "steps": 100, "loop_runs": 1, "loop_steps": 200, "dtypes": ["float64"]},
     "grad": {"batch": 256, "steps": [1000], "dtype": "float64", "mem_limit_gb": 6.0, "remat": [True]},
     "reservoir": {"sizes": [128], "batches": [256], "steps": 1000, "dtype": "float32"},

@@ -22,16 +22,33 @@ def _setup(dtype):
     return jax
 
 
-def _sim(preset, T, controller="anfc", **kw):
+LAWS = ("default", "printed")  # the preset's DSC law as users run it; the law numpy_ref implements
+
+
+def law_params(preset, controller, law="default"):
+    """``controller``'s params of ``preset`` under ``law``: "default" as the preset has them, "printed"
+    through ``numpy_ref.implemented_law`` (the DSC law of SPEC §4 as printed, the work the NumPy
+    baseline does; PID unchanged)."""
+    p = preset.params(controller)
+    if law == "default":
+        return p
+    if law != "printed":
+        raise ValueError(f"law must be one of {LAWS}, got {law!r}")
+    import numpy_ref
+    return numpy_ref.implemented_law(p)
+
+
+def _sim(preset, T, controller="anfc", law="default", **kw):
     """The preset's SimConfig over T steps narrowed to the structure of the preset's plant, of the
-    sine workload (no chirp) and of ``controller``'s params (static m = 0.5; None: m stays a
+    sine workload (no chirp) and of ``controller``'s params under ``law`` (static m = 0.5; the
+    printed law's static switches: the CTD feed-forward, no inner floor; None: m stays a
     parameter), as ``rollout()`` / ``batch_rollout()`` and the batch engine run it."""
     from anfc_jax.sim.rollout import narrow
     from common import sine_batch
     # model=: where the params are traced (controller None), the preset's model still decides the law's c_s and
     # backlash terms, as in the tuner
     return narrow(preset.sim.replace(horizon=T * preset.sim.h, record=False, **kw), preset.plant, sine_batch(1, preset.ramp),
-                  preset.params(controller) if controller else None, model=preset.model)
+                  law_params(preset, controller, law) if controller else None, model=preset.model)
 
 
 def _forward_fn(controller, cfg):
@@ -41,14 +58,14 @@ def _forward_fn(controller, cfg):
     return jax.jit(jax.vmap(make_rollout(controller, cfg), in_axes=(None, None, 0, None, None, *sensor_axis)))
 
 
-def _forward_args(preset, controller, B, dtype):
+def _forward_args(preset, controller, B, dtype, law="default"):
     """Inputs of the jitted rollout; the reference trimmed of its empty slots as rollout() and
     batch_rollout() do (the NumPy baseline gets the same trimmed reference)."""
     import jax.numpy as jnp
     from anfc_jax.sim.rollout import trim_reference
     from common import cast, sine_batch
     ref = trim_reference(sine_batch(B, preset.ramp))
-    args = (cast(preset.params(controller), dtype), cast(preset.plant, dtype), cast(ref, dtype),
+    args = (cast(law_params(preset, controller, law), dtype), cast(preset.plant, dtype), cast(ref, dtype),
             cast(preset.spec, dtype), jnp.zeros((4,), dtype))
     if preset.sim.sensor.ideal:
         return args
@@ -67,11 +84,11 @@ def _with_sensor(preset, name):
 
 
 def _time_forward(preset, controller, B, T, dtype, repeats, section, n_res=None, devices=1, shard=None,
-                  sensor_name=None):
+                  sensor_name=None, law="default"):
     import jax
     from common import jax_sync, record, time_calls
-    cfg = _sim(preset, T, controller)
-    args = _forward_args(preset, controller, B, dtype)
+    cfg = _sim(preset, T, controller, law)
+    args = _forward_args(preset, controller, B, dtype, law)
     if shard is not None:
         args = shard(args)
     fn = _forward_fn(controller, cfg)
@@ -83,9 +100,11 @@ def _time_forward(preset, controller, B, T, dtype, repeats, section, n_res=None,
     n_div = int(jax.numpy.sum(out.diverged))
     rec = record(section, "jax", controller, dtype, B, T, n_res or preset.esn.n, devices, med,
                  compile_seconds=compile_s, repeats=walls, cpu_seconds=cpu, diverged=n_div,
-                 sensor="ideal" if cfg.sensor.ideal else sensor_name)
+                 sensor="ideal" if cfg.sensor.ideal else sensor_name, law=law,
+                 law_structure={"ref_ff": cfg.ref_ff, "inner_floor": cfg.inner_floor, "ctd_m": cfg.ctd_m,
+                                "model_damping": cfg.model_damping, "model_backlash": cfg.model_backlash})
     log(f"  {section} jax {controller} {dtype} B={B} T={T} N={rec['reservoir_size']} dev={devices} "
-        f"sensor={rec['sensor']}: "
+        f"sensor={rec['sensor']} law={law}: "
         f"{med:.3f} s, {rec['steps_per_second']:.3g} steps/s (compile {compile_s:.1f} s)")
     return rec
 
@@ -106,7 +125,7 @@ def worker_forward(cfg, dtype):
         for controller in run["controllers"]:
             for B in run["batches"]:
                 emit(_time_forward(p, controller, B, cfg["steps"], dtype, _repeats(B, cfg["steps"]), "forward",
-                                   sensor_name=run.get("sensor")))
+                                   sensor_name=run.get("sensor"), law=run.get("law", "default")))
 
 
 def worker_reservoir(cfg, dtype):
@@ -196,7 +215,8 @@ def _numpy_inputs(preset, controller, B, dtype):
     from common import sine_batch
     dt = np.dtype(dtype).type
     from anfc_jax.sim.rollout import trim_reference
-    return (nr.to_numpy(preset.params(controller), dt), nr.to_numpy(preset.plant, dt),
+    # numpy_ref implements the printed law whatever the switches say; its params say so too
+    return (nr.to_numpy(law_params(preset, controller, "printed"), dt), nr.to_numpy(preset.plant, dt),
             nr.to_numpy(trim_reference(sine_batch(B, preset.ramp)), dt), nr.to_numpy(preset.spec, dt))
 
 
@@ -250,6 +270,8 @@ def _numpy_structure(cfg):
 
 
 def worker_numpy(cfg, dtype):
+    """The NumPy loops on the law numpy_ref implements (records ``law = "printed"``): the same work as
+    the forward section's ``law = "printed"`` JAX records, checked against them by the check section."""
     import numpy_ref as nr
     from anfc_jax.config import presets
     from common import record, time_calls
@@ -262,14 +284,16 @@ def worker_numpy(cfg, dtype):
     runs, T = cfg["loop_runs"], cfg["loop_steps"]
     args = _numpy_inputs(preset, "anfc", runs, dtype)
     med, walls, cpu = time_calls(lambda: nr.run_loop(*args, T, dtype=dt, **kw), 2)
-    emit(record("numpy", "numpy-loop", "anfc", dtype, runs, T, preset.esn.n, 1, med, repeats=walls, cpu_seconds=cpu))
+    emit(record("numpy", "numpy-loop", "anfc", dtype, runs, T, preset.esn.n, 1, med, repeats=walls, cpu_seconds=cpu,
+                law="printed"))
     log(f"  numpy-loop anfc {dtype}: {runs} runs × {T} steps in {med:.2f} s = {runs * T / med:.3g} steps/s")
     T = cfg["steps"]
     for B in cfg["batches"]:
         args = _numpy_inputs(preset, "anfc", B, dtype)
         reps = 3 if B <= 256 else 2
         med, walls, cpu = time_calls(lambda: nr.run_vectorised(*args, T, dtype=dt, **kw), reps)
-        emit(record("numpy", "numpy-vectorised", "anfc", dtype, B, T, preset.esn.n, 1, med, repeats=walls, cpu_seconds=cpu))
+        emit(record("numpy", "numpy-vectorised", "anfc", dtype, B, T, preset.esn.n, 1, med, repeats=walls, cpu_seconds=cpu,
+                    law="printed"))
         log(f"  numpy-vectorised anfc {dtype} B={B} T={T}: {med:.2f} s = {B * T / med:.3g} steps/s")
 
 

@@ -114,6 +114,33 @@ def test_summary_compile_time_and_pid_ratio():
     assert "scale_saturation" not in s
 
 
+def test_summary_targets_over_numpy_are_the_same_work():
+    """The f64 over NumPy targets come from the JAX records on the printed law (the law numpy_ref
+    implements); the default law's ratio is reported beside them without a target, and the other
+    targets (here the f32 throughput) read the default law's records."""
+    rec = lambda dt, law, sps, **kw: {"section": "forward", "impl": "jax", "controller": "anfc", "dtype": dt, "batch": 4096,
+                                      "steps": 1000, "seconds": 1.0, "steps_per_second": sps, "law": law, **kw}
+    numpy = [{"section": "numpy", "impl": "numpy-vectorised", "controller": "anfc", "dtype": "float64", "batch": 4096,
+              "steps": 100, "seconds": 1.0, "steps_per_second": 1e6, "law": "printed"},
+             {"section": "numpy", "impl": "numpy-loop", "controller": "anfc", "dtype": "float64", "batch": 1,
+              "steps": 200, "seconds": 1.0, "steps_per_second": 4e3}]  # no law field: an older NumPy record
+    s = summarise([rec("float64", "default", 4e6), rec("float64", "printed", 6e6), rec("float32", "default", 8e6),
+                   rec("float32", "printed", 9e6)] + numpy)
+    t = s["targets"]
+    same = t["over_numpy_vectorised_B4096_f64_same_work"]
+    assert (same["value"], same["law"], same["hit"]) == (6.0, "printed", True)
+    assert t["over_numpy_loop_B4096_f64_same_work"]["value"] == pytest.approx(1500.0)
+    full = t["default_law_over_numpy_vectorised_B4096_f64"]
+    assert (full["value"], full["target"], full["hit"]) == (4.0, None, None)
+    assert "over_numpy_vectorised_B4096_f64" not in t
+    assert t["anfc_f32_B4096_steps_per_second"]["value"] == 8e6
+    assert {(q["law"], q["same_work"]) for q in s["ratios_jax_over_numpy"] if q["dtype"] == "float64"} == \
+        {("default", False), ("printed", True)}
+    # records written before the law field: JAX ones ran the default law (no same-work target)
+    old = summarise([{k: v for k, v in rec("float64", "default", 4e6).items() if k != "law"}] + numpy)["targets"]
+    assert "over_numpy_vectorised_B4096_f64_same_work" not in old and "default_law_over_numpy_vectorised_B4096_f64" in old
+
+
 def test_sine_batch_equals_the_per_run_references():
     """The benchmark workload built with array operations is the per-run constructor's, stacked."""
     from common import sine_batch
