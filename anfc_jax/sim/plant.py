@@ -5,6 +5,8 @@ State x = [θl, θ̇l, θm, θ̇m]. The motor torque u is held constant over a c
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -55,28 +57,55 @@ def shaft_torque(delta, p: PlantParams, backlash: str = "blend"):
     return p.k * f
 
 
-def friction(omega, Fc, Fs, omega_s, omega_c, stribeck: bool = True):
-    """Smooth Coulomb friction with optional Stribeck hump: (Fc + (Fs−Fc)e^(−(ω/ωs)²))·tanh(ω/ωc)."""
-    level = Fc + (Fs - Fc) * jnp.exp(-jnp.square(omega / omega_s)) if stribeck else Fc
-    return level * jnp.tanh(omega / omega_c)
+class Reciprocals(NamedTuple):
+    """1/ω_s, 1/ω_c of a plant: the friction's divisors (``dynamics_components``).
+
+    A division costs ≈ 10 multiplications in float64 on XLA:CPU (0.57 against 0.06 ns per
+    element), and the friction divides by ω_c 16 times per run and sample (two RK4 substeps ×
+    four stages × ω_l/ω_c, ω_m/ω_c; and as often by ω_s with a Stribeck hump). So it multiplies
+    by the reciprocals, computed once per rollout outside the time loop (``reciprocals``, called
+    by ``rollout.closed_loop``) or once per ``step``. Every path multiplies by the same correctly
+    rounded 1/ω, so the plant's bits do not depend on where the reciprocals were computed; they
+    differ from a division by at most an ulp in the argument of tanh and exp. (The divisions by
+    J_l, J_m stay: see ``dynamics_components``.)
+    """
+
+    omega_s: object
+    omega_c: object
+
+
+def reciprocals(p: PlantParams) -> Reciprocals:
+    return Reciprocals(1.0 / p.omega_s, 1.0 / p.omega_c)
+
+
+def friction(omega, Fc, Fs, omega_s, omega_c, stribeck: bool = True, inv=None):
+    """Smooth Coulomb friction with optional Stribeck hump: (Fc + (Fs−Fc)e^(−(ω/ωs)²))·tanh(ω/ωc).
+
+    ``inv`` = (1/ω_s, 1/ω_c), if computed ahead: ω/ω is taken as ω·(1/ω) (see ``Reciprocals``)."""
+    inv_s, inv_c = (1.0 / omega_s, 1.0 / omega_c) if inv is None else inv
+    level = Fc + (Fs - Fc) * jnp.exp(-jnp.square(omega * inv_s)) if stribeck else Fc
+    return level * jnp.tanh(omega * inv_c)
 
 
 def disturbance(t, const, amp, freq, step, t_step):
     return const + amp * jnp.sin(2.0 * jnp.pi * freq * t) + step * (t >= t_step)
 
 
-def dynamics_components(x, u, t, p: PlantParams, dist=None, st: PlantStructure = GENERIC):
+def dynamics_components(x, u, t, p: PlantParams, dist=None, st: PlantStructure = GENERIC,
+                        inv: Reciprocals | None = None):
     """ẋ as a tuple (ẋ1, ẋ2, ẋ3, ẋ4) for a state given as a tuple (x1, x2, x3, x4).
 
     Component-wise so that, under vmap, every operation acts on one contiguous batch
     array: a stacked (..., 4) state mixes four different expressions along its minor axis,
     which the CPU backend cannot vectorise (about 3× slower). ``dist`` = (d_l, d_m) at t,
-    if already evaluated (see ``disturbances``).
+    if already evaluated (see ``disturbances``); ``inv`` = ``reciprocals(p)``, if computed
+    ahead (the friction's ω/ω_s, ω/ω_c are multiplications by these).
     """
+    inv = reciprocals(p) if inv is None else inv
     x1, x2, x3, x4 = x
     Ts = shaft_torque(x3 - x1, p, st.backlash)
-    Tfl = friction(x2, p.Fc_l, p.Fs_l, p.omega_s, p.omega_c, st.stribeck)
-    Tfm = friction(x4, p.Fc_m, p.Fs_m, p.omega_s, p.omega_c, st.stribeck)
+    Tfl = friction(x2, p.Fc_l, p.Fs_l, p.omega_s, p.omega_c, st.stribeck, (inv.omega_s, inv.omega_c))
+    Tfm = friction(x4, p.Fc_m, p.Fs_m, p.omega_s, p.omega_c, st.stribeck, (inv.omega_s, inv.omega_c))
     dx2 = -p.b_l * x2 + Ts - Tfl
     dx4 = u - p.b_m * x4 - Ts - Tfm
     if st.disturbance:
@@ -85,6 +114,10 @@ def dynamics_components(x, u, t, p: PlantParams, dist=None, st: PlantStructure =
     if st.shaft_damping:  # T_s = k·f(Δ) + c_s·Δ̇: the damping part, added last (see shaft_torque)
         Tc = p.c_s * (x4 - x2)
         dx2, dx4 = dx2 + Tc, dx4 - Tc
+    # the divisions by J stay divisions: XLA:CPU does not copy a division into several fusions, so
+    # each stage's ẋ2, ẋ4 is computed once and read by the next stage and by the RK4 sum; as a
+    # multiplication by 1/J the whole stage chain is copied into its readers (measured: twice the
+    # arithmetic of the step, ANFC float64 B = 4096 0.6x as fast)
     return (x2, dx2 / p.J_l, x4, dx4 / p.J_m)
 
 
@@ -137,16 +170,20 @@ def rk4(f, x, t, dt, n):
     return x
 
 
-def step(x, u, t, h, substeps, p: PlantParams, dist=None, st: PlantStructure = GENERIC):
+def step(x, u, t, h, substeps, p: PlantParams, dist=None, st: PlantStructure = GENERIC,
+         inv: Reciprocals | None = None):
     """Advance the plant over one control sample [t, t+h] with u held (ZOH).
 
     dist: the output of ``disturbances(t, h, substeps, p)``, if computed ahead (ignored, and
-    need not be computed, when ``st.disturbance`` is False).
+    need not be computed, when ``st.disturbance`` is False). inv: ``reciprocals(p)``, if computed
+    ahead (a loop computes them once, outside its time loop; otherwise once here, for every stage).
     """
+    inv = reciprocals(p) if inv is None else inv
     if dist is None or not st.disturbance:
-        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p, None, st), unstack(x), t, h / substeps, substeps)
+        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p, None, st, inv), unstack(x), t, h / substeps,
+                 substeps)
     else:
         stage = iter(dist)  # rk4 calls f in stage order
-        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p, next(stage), st), unstack(x), t,
+        xs = rk4(lambda xx, tt: dynamics_components(xx, u, tt, p, next(stage), st, inv), unstack(x), t,
                  h / substeps, substeps)
     return jnp.stack(xs, axis=-1)

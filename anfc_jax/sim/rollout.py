@@ -118,6 +118,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
     pst = cfg.plant_structure
     dtype = jnp.result_type(x0)
     h = cfg.h
+    inv = plant_mod.reciprocals(plant)  # the friction's 1/ω_s, 1/ω_c: once per rollout, outside the time loop
 
     def dist_at(t):  # disturbances over [t, t+h], computed one sample ahead (none if all zero)
         return plant_mod.disturbances(t, h, cfg.substeps, plant) if pst.disturbance else None
@@ -158,7 +159,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
             e = jnp.concatenate([(x[0] - xd)[None], e[1:]])  # e1 of the true load angle
             u_act, sens_new = sensor_mod.actuate(scfg, sens_new, u_cmd)
         u = plant_mod.saturate(u_act, plant)
-        xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist, pst))
+        xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist, pst, inv))
         css_new = ctrl.split(cs_new)
         dyn_new = (css_new, sens_new) if sens_on else css_new
         ok = functools.reduce(jnp.logical_and, [jnp.abs(v) < cfg.div_bound for v in xs_new],
