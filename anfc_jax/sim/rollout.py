@@ -102,6 +102,20 @@ def reference_order(controller, cfg: SimConfig) -> int:
     return 2 if cfg.demand or (ctrl.dsc and cfg.ref_ff != "ctd") else 1
 
 
+def _opaque_one(plant: PlantParams):
+    """An exact 1.0 that XLA cannot see through (J_m/J_m, computed before the time loop; no gradient).
+
+    The loop divides the applied torque u by it: the same bits as u (u/1 = u exactly), but a division is
+    an op that XLA:CPU's fusion does not copy into several consumers, so u is computed once per sample
+    and stored. As a chain of cheap ops, u (the law's last surface, the reservoir's dot product W2·Φ, the
+    torque limit) was recomputed inside every fusion of the plant's RK4 stages that reads it: measured on
+    ANFC float64 at B = 4096 (optimised HLO per run and sample), 3442 → 2708 arithmetic ops with the
+    default law and 2301 → 2135 with the printed one, ≈ 1.35× and ≈ 1.2× the throughput. One division per
+    run and sample. J_m > 0 (a plant's inertia), so J_m/J_m is 1 exactly (IEEE division is correctly
+    rounded); shape () or (B,) with a batched plant."""
+    return jax.lax.stop_gradient(plant.J_m / plant.J_m)
+
+
 def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0, sensor=None):
     """``(carry0, step)`` of the closed loop; ``step(params, carry, k) -> (carry, StepOut)``.
 
@@ -119,6 +133,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
     dtype = jnp.result_type(x0)
     h = cfg.h
     inv = plant_mod.reciprocals(plant)  # the friction's 1/ω_s, 1/ω_c: once per rollout, outside the time loop
+    one = _opaque_one(plant)
 
     def dist_at(t):  # disturbances over [t, t+h], computed one sample ahead (none if all zero)
         return plant_mod.disturbances(t, h, cfg.substeps, plant) if pst.disturbance else None
@@ -158,7 +173,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
         if sens_on:
             e = jnp.concatenate([(x[0] - xd)[None], e[1:]])  # e1 of the true load angle
             u_act, sens_new = sensor_mod.actuate(scfg, sens_new, u_cmd)
-        u = plant_mod.saturate(u_act, plant)
+        u = plant_mod.saturate(u_act, plant) / one  # the same bits, computed once (see _opaque_one)
         xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist, pst, inv))
         css_new = ctrl.split(cs_new)
         dyn_new = (css_new, sens_new) if sens_on else css_new
