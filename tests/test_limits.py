@@ -287,6 +287,51 @@ def test_inner_floor_is_the_linear_law_beyond_the_inner_funnels(default):
     assert narrow(cfg, default.plant, ref).inner_floor  # params unknown (traced): kept
 
 
+def test_braking_curve_is_linear_below_its_knee():
+    """One ANFC step by hand (derivation §4f): the braking curve is a proximate time-optimal law,
+    V = c1·|e1| below the knee a/c1² and √(2a|e1| − (a/c1)²) beyond it, used beyond (1 − ε)·F1 where it
+    exceeds the funnel law. With `realistic`'s gains the knee (0.031 rad at rest) lies beyond (1 − ε)·F1
+    (0.025 rad), so between the two the curve is the linear law; before, V was 0 there and the widened funnel
+    law, −(1 − ε)(k1 − Ḟ1)·sign(e1), set v1 (what brake = 0 gives). On a resting reference with x2 = 0, the
+    CTDs at 0 and Ŵ = 0, e2 = x2 − α1 = −v1 in every feed-forward mode."""
+    from anfc_jax.sim.controllers import Measurement
+    from anfc_jax.sim.controllers.dsc import ANFC, DSCState
+
+    p = presets.get("realistic")
+    P = p.params("anfc")
+    cfg = p.sim
+    assert cfg.gain_form == "derived"
+    t, u_max = 5.0, 30.0
+    m = P.model
+    eps, k1, brake = float(P.rec_eps), float(P.k[0]), float(P.brake)
+    decay = float(P.phi0[0]) * np.exp(-float(P.a[0]) * t)
+    F1, F1dot = float(P.phiinf[0]) + decay, -float(P.a[0]) * decay
+    c = (k1 - F1dot) / F1
+    a = brake * u_max / (float(m.J_m) + float(m.J_l))
+    knee = a / c ** 2
+    assert (1.0 - eps) * F1 < 0.9 * knee  # the linear part of the curve is reachable beyond (1 − ε)·F1
+    n = P.esn.W_unit.shape[0]
+
+    @jax.jit
+    def v1(params, x1):
+        meas = Measurement(jnp.asarray(t), jnp.stack([x1, 0.0, x1, 0.0]), jnp.asarray(0.0), jnp.asarray(0.0),
+                           jnp.asarray(u_max), jnp.asarray(0.0))
+        s = DSCState(jnp.zeros((4, 2)), jnp.zeros(n), jnp.zeros((2, n)), jnp.zeros(4), jnp.zeros(4))
+        e = ANFC.step(params, s, meas, cfg)[2].e
+        return e[0], -e[1]
+
+    for sign in (1.0, -1.0):
+        e1 = sign * 0.5 * ((1.0 - eps) * F1 + knee)  # between the funnel's edge and the knee
+        got_e1, got = (float(x) for x in v1(P, e1))
+        assert got_e1 == e1
+        assert got == pytest.approx(-c * e1, rel=1e-9)
+        funnel_law = float(v1(P._replace(brake=0.0), e1)[1])
+        assert funnel_law == pytest.approx(-sign * (1.0 - eps) * (k1 - F1dot), rel=1e-9)
+        assert abs(got) > 1.05 * abs(funnel_law)  # the old law (V = 0 below the knee) is measurably weaker
+        e1 = sign * 3.0 * knee  # beyond the knee: the square-root branch
+        assert float(v1(P, e1)[1]) == pytest.approx(-sign * np.sqrt(2.0 * a * abs(e1) - (a / c) ** 2), rel=1e-9)
+
+
 def test_model_backlash_is_inverted_in_alpha2_and_cancelled_in_u(default):
     """One ANFC step by hand (derivation §4g, [model] alpha and r): at rest on a resting reference (e1 = e2 = 0,
     α1 = v2 = 0) with the CTDs at 0, α2 = x1 + g(y) where y = −(J_l/k)·Ŵ1ᵀΦ is the linear design's twist, so

@@ -65,16 +65,18 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         return 1.0 - p.adapt_gate * (1.0 - inside)
 
     def braking(e, c):
-        """V(|e|) = √(2a|e| − (a/c)²) beyond the knee |e| > a/c² (0 below): the load-speed correction of a
-        proximate time-optimal law, tangent to c·|e| at the knee, whose braking a is the share ``brake``
-        of u_max left by the reference's own rigid-body demand, over J_m + J_l of the model (§4f)."""
+        """V(|e|): the load-speed correction of a proximate time-optimal law, √(2a|e| − (a/c)²) beyond the
+        knee |e| > a/c² and c·|e| below it (C¹ at the knee; 0 where a = 0), whose braking a is the share
+        ``brake`` of u_max left by the reference's own rigid-body demand, over J_m + J_l of the model (§4f).
+        It is used only beyond (1 − ε)·F1 (``surface``), so the linear part acts only where the knee lies
+        beyond that edge (gains whose c is small next to √a/F1, e.g. `realistic`'s)."""
         J = mdl.J_m + mdl.J_l
         u_ref = jnp.abs(J * xdd_ref + (mdl.b_m + mdl.b_l) * meas.xd_dot)
         a = jnp.maximum(p.brake * jnp.where(jnp.isfinite(meas.u_max), meas.u_max, 0.0) - u_ref, 0.0) / J
         ae = jnp.abs(e)
         on = (a > 0) & (ae > a / (c * c))
         arg = jnp.where(on, 2.0 * a * ae - (a / c) ** 2, 1.0)  # > (a/c)² where on; 1 elsewhere (finite gradient)
-        return jnp.where(on, jnp.sqrt(arg), 0.0)
+        return jnp.where(on, jnp.sqrt(arg), jnp.where(a > 0, c * ae, 0.0))
 
     def surface(i, e):
         """(v_i, adaptation drive) such that ż_i = ξ_i·w_i (funnel) or ė_i = −k_i e_i (ANC)."""
