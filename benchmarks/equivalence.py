@@ -109,7 +109,7 @@ def compare(commit: str = DEFAULT_COMMIT, horizon: float = 2.0, controllers=("an
         params, plant = P.params(ctrl), P.plant
         if hasattr(params, "ff"):  # the original law: the CTD feed-forward, no gate, no braking, no floor, no
             # model backlash (issue 19)
-            params = params._replace(ff=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0,
+            params = params._replace(ff=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0, brake_ahead=0.0,
                                      model=params.model._replace(alpha=0.0))
         for name, ref in refs.items():
             batched = np.ndim(ref.offset) > 0

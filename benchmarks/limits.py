@@ -49,9 +49,9 @@ def cases():
 def variants(p):
     """{column: (controller, preset)}."""
     def law(**kw):
-        anc = {k: v for k, v in kw.items() if k != "brake"}
+        anc = {k: v for k, v in kw.items() if k not in ("brake", "brake_ahead")}
         return p.replace(anfc=dataclasses.replace(p.anfc, **kw), anc=dataclasses.replace(p.anc, **anc))
-    printed = law(ref_ff="ctd", adapt_gate=0.0, brake=0.0, inner_floor=0.0)
+    printed = law(ref_ff="ctd", adapt_gate=0.0, brake=0.0, inner_floor=0.0, brake_ahead=0.0)
     printed = printed.replace(model=printed.model._replace(alpha=0.0))  # and no model backlash (§4g)
     return {"ANFC": ("anfc", p), "ANFC ctd": ("anfc", law(ref_ff="ctd")), "ANFC printed": ("anfc", printed),
             "ANC": ("anc", p), "ANC printed": ("anc", printed), "PID": ("pid", p)}

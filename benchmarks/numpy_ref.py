@@ -35,7 +35,7 @@ class Out(NamedTuple):
 # the DSC law of SPEC §4 as printed: the switches added since (saturation compensation, exact reference
 # feed-forward, adaptation gate, braking curve, inner floor; derivation §4b-4f) off. numpy_ref implements
 # that law; the model's c_s and backlash (§4g) it mirrors.
-PRINTED_LAW = {"aw": 0.0, "ff": 0.0, "adapt_gate": 0.0, "brake": 0.0, "inner_floor": 0.0}
+PRINTED_LAW = {"aw": 0.0, "ff": 0.0, "adapt_gate": 0.0, "brake": 0.0, "inner_floor": 0.0, "brake_ahead": 0.0}
 
 
 def implemented_law(params):

@@ -177,7 +177,7 @@ def test_compensation_keeps_weights_bounded_on_an_infeasible_reference(loop_cfg)
     ref = references.sine(A, 1 / 3.0, ramp=1.0)
     # the law of §4b alone: the CTD feed-forward, no adaptation gate and no braking curve (the gate of §4d
     # also stops this wind-up: tests/test_limits.py)
-    P = d.params("anfc")._replace(ff=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0)
+    P = d.params("anfc")._replace(ff=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0, brake_ahead=0.0)
     on = rollout("anfc", P, d.plant, ref, d.spec, cfg)
     off = rollout("anfc", P._replace(aw=0.0), d.plant, ref, d.spec, cfg)
     w_on = np.max(np.asarray(on.record.wnorm), axis=0)

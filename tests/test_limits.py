@@ -22,13 +22,13 @@ def default():
 def _with(p, **kw):
     """``p`` with the same DSC-table values in ANFC and ANC (brake, brake_gate, adapt_leak are funnel fields,
     written in [anfc] only: ANC takes adapt_leak from there; brake and brake_gate act on the funnel law only)."""
-    anc = {k: v for k, v in kw.items() if k not in ("brake", "brake_gate", "adapt_leak")}
+    anc = {k: v for k, v in kw.items() if k not in ("brake", "brake_gate", "adapt_leak", "brake_ahead")}
     return p.replace(anfc=dataclasses.replace(p.anfc, **kw), anc=dataclasses.replace(p.anc, **anc))
 
 
 def _printed(p):
     """The DSC laws as before issue 19: feed-forward through the CTDs, no gate, no braking curve."""
-    return _with(p, ref_ff="ctd", adapt_gate=0.0, brake=0.0, inner_floor=0.0)
+    return _with(p, ref_ff="ctd", adapt_gate=0.0, brake=0.0, inner_floor=0.0, brake_ahead=0.0)
 
 
 # ------------------------------------------------------------------------------- the C³ ramp-in
@@ -330,6 +330,52 @@ def test_braking_curve_is_linear_below_its_knee():
         assert abs(got) > 1.05 * abs(funnel_law)  # the old law (V = 0 below the knee) is measurably weaker
         e1 = sign * 3.0 * knee  # beyond the knee: the square-root branch
         assert float(v1(P, e1)[1]) == pytest.approx(-sign * np.sqrt(2.0 * a * abs(e1) - (a / c) ** 2), rel=1e-9)
+
+
+def test_brake_ahead_takes_the_rest_budget_where_the_reference_comes_to_rest(default):
+    """One ANFC step by hand (derivation §4f, ``brake_ahead``): 0.5 rad behind a reference that still
+    decelerates at ẍ_d = 100 rad/s² (rigid-body load 21 N·m > brake·u_max = 15 N·m), the present budget is
+    0, so V = 0 and the widened funnel law sets v1. Where the reference is at rest brake_ahead s ahead (the
+    Measurement's ``ahead`` = (ẋ_d, ẍ_d) there = (0, 0)), the budget is the rest budget a = brake·u_max/J and
+    v1 = −sign(e1)·√(2a|e1| − (a/c1)²); where it is not (ẍ_d = 100 ahead too), or with brake_ahead = 0, the
+    funnel law again. On a resting reference with x2 = 0 and the CTDs at 0, e2 = x2 − α1 = −v1."""
+    from anfc_jax.sim.controllers import Measurement
+    from anfc_jax.sim.controllers.dsc import ANFC, DSCState
+
+    P = default.params("anfc")
+    cfg = default.sim
+    assert cfg.gain_form == "derived" and cfg.brake_ahead and float(P.brake_ahead) == 0.15  # on in `default`
+    t, u_max, acc = 5.0, 30.0, 100.0
+    m = P.model
+    J = float(m.J_m) + float(m.J_l)
+    assert J * acc > float(P.brake) * u_max  # the present budget is 0
+    eps, k1 = float(P.rec_eps), float(P.k[0])
+    decay = float(P.phi0[0]) * np.exp(-float(P.a[0]) * t)
+    F1, F1dot = float(P.phiinf[0]) + decay, -float(P.a[0]) * decay
+    c = (k1 - F1dot) / F1
+    a = float(P.brake) * u_max / J
+    n = P.esn.W_unit.shape[0]
+
+    @jax.jit
+    def v1(params, x1, ahead):
+        meas = Measurement(jnp.asarray(t), jnp.stack([x1, 0.0, x1, 0.0]), jnp.asarray(0.0), jnp.asarray(0.0),
+                           jnp.asarray(u_max), jnp.asarray(acc), ahead)
+        s = DSCState(jnp.zeros((4, 2)), jnp.zeros(n), jnp.zeros((2, n)), jnp.zeros(4), jnp.zeros(4))
+        return -ANFC.step(params, s, meas, cfg)[2].e[1]
+
+    rest, moving = (jnp.asarray(0.0), jnp.asarray(0.0)), (jnp.asarray(0.0), jnp.asarray(acc))
+    for sign in (1.0, -1.0):
+        e1 = sign * 0.5
+        funnel_law = -sign * (1.0 - eps) * (k1 - F1dot)
+        assert float(v1(P, e1, rest)) == pytest.approx(-sign * np.sqrt(2.0 * a * 0.5 - (a / c) ** 2), rel=1e-9)
+        assert float(v1(P, e1, moving)) == pytest.approx(funnel_law, rel=1e-9)
+        assert float(v1(P._replace(brake_ahead=0.0), e1, rest)) == pytest.approx(funnel_law, rel=1e-9)
+    # rollout() evaluates the reference ahead only where some concrete params.brake_ahead is not 0
+    ref = references.paper_case("case1", default.ramp)
+    assert narrow(cfg, default.plant, ref, P).brake_ahead
+    assert not narrow(cfg, default.plant, ref, P._replace(brake_ahead=0.0)).brake_ahead
+    assert not narrow(cfg, default.plant, ref, default.params("pid")).brake_ahead
+    assert narrow(cfg, default.plant, ref).brake_ahead  # params unknown (traced): kept
 
 
 def test_model_backlash_is_inverted_in_alpha2_and_cancelled_in_u(default):

@@ -93,7 +93,7 @@ def test_file_reference_reproduces_the_analytic_sine_run(tmp_path):
     test_second_derivative_and_a_missing_scipy."""
     p = presets.get("default")
     p = p.replace(sim=p.sim.replace(horizon=3.0))
-    law = p.params("anfc")._replace(ff=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0)
+    law = p.params("anfc")._replace(ff=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0, brake_ahead=0.0)
     ana = rollout("anfc", law, p.plant, references.sine(A, P, ramp=0.0), p.spec, p.sim)
     xa = np.asarray(ana.record.x)
     for derivative, tol_all, tol_late in ((True, 1e-6, 1e-7), (False, 1e-3, 1e-6)):  # measured 1.3e-8; 1.1e-4, 2.7e-8

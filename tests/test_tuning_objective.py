@@ -121,6 +121,7 @@ def test_static_structure_covers_every_case_of_the_stream():
                                                   shaft_damping=False)
     assert full.chirp and not full.model_damping  # default: c_s = 0 in [plant] and [model]
     assert full.inner_floor  # default: [anfc] inner_floor = 1, the law's floor terms kept
+    assert full.brake_ahead  # default: [anfc] brake_ahead = 0.15 s, the reference evaluated ahead too
     assert not full.model_backlash  # default: [model] alpha = 0, the law's backlash terms left out (§4g)
     some = data.training_stream(pre, 0, H, families=("sine", "multisine"), kinds=("nominal", "perturbed"))
     narrow = data.structure(cfg, some)
@@ -129,9 +130,11 @@ def test_static_structure_covers_every_case_of_the_stream():
     assert not narrow.chirp
     for step in range(5):  # every later batch fits the probed structure
         c = some.batch(step, 4)
-        assert rollout.narrow(cfg, c.plants, c.refs, model=pre.model, inner_floor=pre.anfc.inner_floor) == narrow
-    # paper: [anfc] inner_floor = 0, the law's floor terms left out
-    assert not data.structure(cfg, data.training_stream(presets.get("paper"), 0, H)).inner_floor
+        assert rollout.narrow(cfg, c.plants, c.refs, model=pre.model, inner_floor=pre.anfc.inner_floor,
+                              brake_ahead=pre.anfc.brake_ahead) == narrow
+    # paper: [anfc] inner_floor = 0 and brake_ahead = 0, the law's floor terms and the look-ahead left out
+    paper = data.structure(cfg, data.training_stream(presets.get("paper"), 0, H))
+    assert not paper.inner_floor and not paper.brake_ahead
     damped = data.structure(cfg, data.training_stream(presets.get("heavy"), 0, H))  # c_s > 0 in both tables
     assert damped.plant_structure.shaft_damping and damped.model_damping
 

@@ -150,7 +150,8 @@ def structure(cfg, stream: Stream):
     structure depends only on its kind and a reference's chirp only on its family, so the
     probe covers them all."""
     p = stream.probe()
-    return narrow(cfg, p.plants, p.refs, model=stream.preset.model, inner_floor=stream.preset.anfc.inner_floor)
+    return narrow(cfg, p.plants, p.refs, model=stream.preset.model, inner_floor=stream.preset.anfc.inner_floor,
+                  brake_ahead=stream.preset.anfc.brake_ahead)
 
 
 def training_stream(preset, seed: int, horizon: float, fixed: bool = False, **kw) -> Stream:

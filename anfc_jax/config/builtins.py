@@ -82,7 +82,7 @@ def _default() -> Preset:
     # linear law at the nominal gain (inner_floor, §4f: it needs the adaptation gate)
     anfc = DSCSpec(k=tuple(3.0 * w * p for w, p in zip(_OMEGA, _PHI_INF)), lam=_WORK_LAM, phi0=phi0,
                    phiinf=_PHI_INF, ref_ff="exact", adapt_gate=1.0, brake=0.5,
-                   brake_gate=1.0, adapt_leak=1.0, inner_floor=1.0)
+                   brake_gate=1.0, adapt_leak=1.0, inner_floor=1.0, brake_ahead=0.15)
     model = ModelParams()  # [model] alpha = 0: no model backlash (an opt-in switch, derivation §4g)
     return Preset(
         name="default",

@@ -68,6 +68,7 @@ RULES: dict = {
         "model_backlash": flag(stored=False, doc="derived from the controller's model alpha by rollout (static structure)"),
         "ref_ff": flag(stored=False, doc="derived from the DSC controller's ref_ff by rollout (static structure)"),
         "inner_floor": flag(stored=False, doc="derived from the DSC controller's inner_floor by rollout (static structure)"),
+        "brake_ahead": flag(stored=False, doc="derived from the DSC controller's brake_ahead by rollout (static structure)"),
         "demand": flag(stored=False, doc="set by `anfc compare --demand` (over-limit metrics; static structure)"),
     },
     PlantParams: {
@@ -124,6 +125,9 @@ RULES: dict = {
         "adapt_leak": number("in [0, 1]", funnel=True,
                              note="the weights relax with 1/rec_tau where adapt_gate closes: 1 = on, 0 = off; ANC takes "
                                   "this one and leaks where its own gate closes"),
+        "brake_ahead": number("in [0, 1]", "s", funnel=True,
+                              note="the braking curve's budget is that of the reference at rest where the reference is "
+                                   "at rest this far ahead (a trajectory known in advance); 0 = off; ANFC only"),
         "inner_floor": number("in [0, 1]", funnel=True,
                               note="beyond (1 - rec_eps)·F_i of surfaces 2-4 at least the linear law at the nominal "
                                    "gain: 1 = on, 0 = off; ANFC only"),

@@ -48,6 +48,7 @@ class DSCSpec:
     brake: float = 0.0  # share of u_max/(J_m + J_l) of the braking curve beyond the funnel (§4f); 0 = off (the print)
     brake_gate: float = 0.0  # no adaptation while the braking curve sets v1 (derivation §4f): 1 = on, 0 = off; ANFC only (ANC has no braking curve)
     adapt_leak: float = 0.0  # Ŵ_j relaxes with 1/rec_tau where the adaptation gate closes (derivation §4f): 1 = on; ANC takes ANFC's (funnel field) and leaks where its own gate closes
+    brake_ahead: float = 0.0  # s: where the reference is at rest this far ahead, the braking curve's budget is the rest budget (derivation §4f); 0 = off (the print); ANFC only
     inner_floor: float = 0.0  # beyond (1 − ε)·F_i, i = 2..4, at least the linear law at the nominal gain (derivation §4f): 1 = on, 0 = off (the print); ANFC only
     ref_ff: str = "ctd"  # reference feed-forward (docs/derivation.md §4e): "ctd" (the print) or "exact"
 

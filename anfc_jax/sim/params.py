@@ -92,6 +92,7 @@ class DSCParams(NamedTuple):
     brake_gate: float = 0.0  # no adaptation while the braking curve sets v1 (§4f): 1 = on, 0 = off (the print); ANFC only
     adapt_leak: float = 0.0  # Ŵ_j relaxes with 1/rec_tau where the §4d gate closes (§4f): 1 = on, 0 = off (the print); ANFC and ANC
     inner_floor: float = 0.0  # beyond (1 − ε)·F_i, i = 2..4, at least the linear law c_i·|e_i| (§4f): 1 = on, 0 = off (the print); ANFC only
+    brake_ahead: float = 0.0  # s: the braking budget looks this far ahead where the reference comes to rest (§4f); 0 = off; ANFC only
     ff: float = 0.0  # reference feed-forward (§4e): 0 = through the CTDs ("ctd", the print), 1 = exact ("exact")
 
 
@@ -168,6 +169,8 @@ class SimConfig:
     # (rollout() narrows it from concrete params.ff); None: read from params.ff (traced, both terms compiled)
     inner_floor: bool = True  # the DSC law has the inner_floor terms (§4f; rollout() drops them when every
     # concrete params.inner_floor is 0, the tuner when its preset's is: the program before the switch existed)
+    brake_ahead: bool = True  # the loop evaluates ẋ_d, ẍ_d at t + params.brake_ahead for the DSC law's braking budget
+    # (§4f; rollout() drops it where every concrete params.brake_ahead is 0, the tuner where its preset's is)
     demand: bool = False  # the loop evaluates the rigid-body torque demand of the reference at every sample
     # and adds the over-limit metrics (metrics.demand_*; `anfc compare --demand`)
 

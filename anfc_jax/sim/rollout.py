@@ -141,7 +141,19 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
     t0 = jnp.zeros((), dtype)
     ref_c = references.split(ref)
     order = reference_order(ctrl, cfg)  # ẍ_d only where the law's feed-forward or the demand metrics use it
-    ref_at = lambda t: references.split_value_and_derivative(ref_c, t, cfg.chirp, order)
+    # ANFC's braking budget (§4f, brake_ahead): ẋ_d and ẍ_d also at t + brake_ahead, carried with x_d(t)
+    ahead_on = bool(cfg.brake_ahead) and ctrl.own_funnel
+
+    def ref_at(t):
+        r = references.split_value_and_derivative(ref_c, t, cfg.chirp, order)
+        if ahead_on:
+            ra = references.split_value_and_derivative(ref_c, t + params.brake_ahead, cfg.chirp, 2)
+            r = (*r, ra[1], ra[2])
+        return r
+
+    def ahead(r):
+        return (r[-2], r[-1]) if ahead_on else None
+
     r0 = ref_at(t0)
     xd0, xdd0 = r0[0], r0[1]
     xd2_0 = r0[2] if order == 2 else None
@@ -150,7 +162,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
         fx = sensor_mod.fixed(scfg, sensor, h)  # loop invariants: noise key, filter/observer gains
         sens0 = sensor_mod.init(scfg, sensor, x0, h)
         xm0 = sensor_mod.measure(scfg, sensor, sens0, x0, 0, h, fx)[0]
-    cstate0 = ctrl.init(params, Measurement(t0, xm0, xd0, xdd0, plant.u_max, xd2_0), cfg)
+    cstate0 = ctrl.init(params, Measurement(t0, xm0, xd0, xdd0, plant.u_max, xd2_0, ahead(r0)), cfg)
     carry0 = LoopCarry(plant_mod.unstack(x0), ctrl.split(cstate0), jnp.zeros((), bool), r0,
                        dist_at(t0), sens0)
 
@@ -166,7 +178,7 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
         xm = None
         if sens_on:
             xm, sens_new = sensor_mod.measure(scfg, sensor, sens, x, k, h, fx)
-        meas = Measurement(t, x if xm is None else xm, xd, xd_dot, plant.u_max, xd_ddot)
+        meas = Measurement(t, x if xm is None else xm, xd, xd_dot, plant.u_max, xd_ddot, ahead(rk))
         cs_new, u_cmd, info = ctrl.step(p, cs, meas, cfg)
         e = info.e
         u_act = u_cmd
@@ -262,7 +274,8 @@ def trim_reference(ref):
                         move_dx=take(ref.move_dx, keep_m))
 
 
-def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inner_floor=None) -> SimConfig:
+def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inner_floor=None,
+           brake_ahead=None) -> SimConfig:
     """``cfg`` with the static structure of concrete ``plant``, ``ref`` and controller ``params``
     (one run or a stacked batch): plant terms and the reference's chirp that are exactly zero
     in every run are left out of the program, which gives the same bits (x + 0·y = x); a CTD
@@ -274,7 +287,8 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inn
     run: the law's backlash terms left out, derivation §4g). Traced values (inside jit, vmap or grad)
     keep the generic structure; a structure already narrowed is kept. The DSC law's ``inner_floor``
     terms are left out where every concrete ``params.inner_floor`` (or ``inner_floor``, where the
-    params will be traced) is 0, and for params without the field (PID)."""
+    params will be traced) is 0, and for params without the field (PID); so is the reference preview
+    of ``brake_ahead`` (the loop's second reference evaluation)."""
     if cfg.plant_structure == GENERIC:
         cfg = cfg.replace(plant_structure=plant_mod.structure_of(plant))
     mdl = getattr(params, "model", None) if model is None else model
@@ -290,6 +304,10 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inn
         floor = inner_floor if inner_floor is not None else getattr(params, "inner_floor", None if params is None else 0.0)
         if _all_equal(floor, 0.0):
             cfg = cfg.replace(inner_floor=False)
+    if cfg.brake_ahead:
+        ahead = brake_ahead if brake_ahead is not None else getattr(params, "brake_ahead", None if params is None else 0.0)
+        if _all_equal(ahead, 0.0):
+            cfg = cfg.replace(brake_ahead=False)
     if cfg.ref_ff is None:
         ff = getattr(params, "ff", None)
         for value, mode in zip((0.0, 1.0), REF_FF):

@@ -63,7 +63,7 @@ def dsc_params(preset, which: str) -> DSCParams:
         gamma=np.array(s.gamma, float), sigma=np.array(s.sigma, float),
         rec_eps=float(f.rec_eps), rec_tau=float(f.rec_tau), aw=float(s.aw), adapt_gate=float(s.adapt_gate),
         brake=float(f.brake), brake_gate=float(f.brake_gate),
-        adapt_leak=float(f.adapt_leak), inner_floor=float(f.inner_floor), ff=float(REF_FF.index(s.ref_ff)),
+        adapt_leak=float(f.adapt_leak), inner_floor=float(f.inner_floor), brake_ahead=float(f.brake_ahead), ff=float(REF_FF.index(s.ref_ff)),
         esn=make_esn(e.n, e.seed, e.rho, e.input_gain, e.input_scale, e.C, e.leak), model=preset.model)
 
 

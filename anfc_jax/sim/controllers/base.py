@@ -18,6 +18,7 @@ class Measurement(NamedTuple):
     xd_dot: Any  # rad/s, exact reference derivative
     u_max: Any  # N·m, actuator limit (for anti-windup)
     xd_ddot: Any = None  # rad/s², exact second reference derivative (None: not computed by the loop)
+    ahead: Any = None  # (ẋ_d, ẍ_d) at t + params.brake_ahead (DSC braking budget, §4f; None: not computed)
 
 
 class Info(NamedTuple):

@@ -31,6 +31,9 @@ class _Law(NamedTuple):
     gate: Any  # (2,) the §4d gate of the drives of Ŵ1 and Ŵ2 (1 inside (1 − ε)·F_i; its leak is 1 − gate, §4f)
 
 
+REST_SHARE = 0.05  # brake_ahead: the reference counts as at rest where its rigid-body load is below this share of u_max
+
+
 def backlash_inverse(y, alpha, r):
     """The twist Δ at which the model's smooth backlash f(Δ) = Δ − α·tanh(rΔ/2) transmits the linear
     design's twist y, approximately (derivation §4g): Δ = y + α·tanh(y/w), exact as |y| → ∞ (f → Δ − α·sign Δ),
@@ -72,7 +75,15 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         beyond that edge (gains whose c is small next to √a/F1, e.g. `realistic`'s)."""
         J = mdl.J_m + mdl.J_l
         u_ref = jnp.abs(J * xdd_ref + (mdl.b_m + mdl.b_l) * meas.xd_dot)
-        a = jnp.maximum(p.brake * jnp.where(jnp.isfinite(meas.u_max), meas.u_max, 0.0) - u_ref, 0.0) / J
+        u_lim = jnp.where(jnp.isfinite(meas.u_max), meas.u_max, 0.0)
+        a = jnp.maximum(p.brake * u_lim - u_ref, 0.0) / J
+        if cfg.brake_ahead and meas.ahead is not None:  # brake_ahead (static: rollout() leaves it out where 0)
+            # where the reference is at rest brake_ahead s from now (its rigid-body load J|ẍ_d| + b|ẋ_d| there below
+            # REST_SHARE·u_max: a p2p's dwell, never an infeasible sine), the budget is the larger of now's and then's
+            v_a, acc_a = meas.ahead
+            load = J * jnp.abs(acc_a) + (mdl.b_m + mdl.b_l) * jnp.abs(v_a)
+            rest = (p.brake_ahead > 0) & (load <= REST_SHARE * u_lim)
+            a = jnp.where(rest, jnp.maximum(a, jnp.maximum(p.brake * u_lim - load, 0.0) / J), a)
         ae = jnp.abs(e)
         on = (a > 0) & (ae > a / (c * c))
         arg = jnp.where(on, 2.0 * a * ae - (a / c) ** 2, 1.0)  # > (a/c)² where on; 1 elsewhere (finite gradient)
