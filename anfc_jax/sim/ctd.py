@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .plant import rk4
+from .plant import rk4, store
 
 SPOW_EPS = 1e-9  # smoothing radius of |δ|^p·sgn(δ) at the origin (units of δ)
 
@@ -61,8 +61,10 @@ def ctd_rhs(s, x_r, lam, m):
 
 
 def ctd_step(s, x_r, lam, m, h, substeps=1):
-    """Advance CTD state(s) s = [ϑ, υ] over h with x_r held."""
-    th, up = rk4(lambda ss, _t: ctd_rhs_pair(ss, x_r, lam, m), (s[..., 0], s[..., 1]), 0.0,
+    """Advance CTD state(s) s = [ϑ, υ] over h with x_r held. Each stage's (ϑ̇, υ̇) is stored once
+    (``plant.store``): read by the next stage and the RK4 sum, XLA:CPU copied the stage chains into both."""
+    rhs = lambda ss, _t: tuple(store(v) for v in ctd_rhs_pair(ss, x_r, lam, m))
+    th, up = rk4(rhs, (s[..., 0], s[..., 1]), 0.0,
                  h / substeps, substeps)
     return jnp.stack([th, up], axis=-1)
 

@@ -5,6 +5,7 @@ State x = [θl, θ̇l, θm, θ̇m]. The motor torque u is held constant over a c
 """
 from __future__ import annotations
 
+import contextlib
 from typing import NamedTuple
 
 import jax
@@ -15,6 +16,36 @@ from .params import GENERIC, PlantParams, PlantStructure
 
 
 _DIST = ("dl_const", "dl_amp", "dl_step", "dm_const", "dm_amp", "dm_step")
+
+
+_ONES: list = []  # the opaque exact ones of the closed-loop steps being traced (``storing``), innermost last
+
+
+@contextlib.contextmanager
+def storing(one):
+    """Trace the enclosed code with ``store`` dividing by ``one``: an exact 1.0 that XLA cannot see through,
+    computed before the time loop (``rollout._opaque_one``). ``rollout.closed_loop``'s step traces the
+    controller and the plant under it; elsewhere (a plant step of its own, ``anfc identify``, a controller's
+    initial state) ``store`` is the identity and the program is as before."""
+    _ONES.append(one)
+    try:
+        yield
+    finally:
+        _ONES.pop()
+
+
+def store(x):
+    """``x``, computed once per sample: x / 1, the same bits (u/1 = u exactly), under ``storing``; else x.
+
+    XLA:CPU's fusion copies a chain of cheap ops into every fusion that reads its result, but not a
+    division (an op it does not duplicate), so the divided value is computed once and stored. Used where
+    the optimised HLO showed a value recomputed in many fusions (rollout.py's ``_opaque_one`` for the
+    torque; the CTD stage derivatives, the plant's twist): ANFC float64 at B = 4096, arithmetic per run
+    and sample 2744 → 2540 (default law), 2153 → 1949 (printed law), results bitwise the same. The one is
+    a parameter of the loop, so XLA keeps the division (by a value it computes inside the loop, it turns
+    x/1 into x·(1/1), a multiplication, and copies the chain again). No gradient flows into the one
+    (stop_gradient), and the cotangent of x/1 is that of x divided by 1, exactly the same."""
+    return x / _ONES[-1] if _ONES else x
 
 
 def structure_of(plant: PlantParams) -> PlantStructure:
@@ -103,7 +134,7 @@ def dynamics_components(x, u, t, p: PlantParams, dist=None, st: PlantStructure =
     """
     inv = reciprocals(p) if inv is None else inv
     x1, x2, x3, x4 = x
-    Ts = shaft_torque(x3 - x1, p, st.backlash)
+    Ts = shaft_torque(store(x3 - x1), p, st.backlash)  # the twist, stored: read by every stage's torque terms
     Tfl = friction(x2, p.Fc_l, p.Fs_l, p.omega_s, p.omega_c, st.stribeck, (inv.omega_s, inv.omega_c))
     Tfm = friction(x4, p.Fc_m, p.Fs_m, p.omega_s, p.omega_c, st.stribeck, (inv.omega_s, inv.omega_c))
     dx2 = -p.b_l * x2 + Ts - Tfl

@@ -167,14 +167,16 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
         if sens_on:
             xm, sens_new = sensor_mod.measure(scfg, sensor, sens, x, k, h, fx)
         meas = Measurement(t, x if xm is None else xm, xd, xd_dot, plant.u_max, xd_ddot)
-        cs_new, u_cmd, info = ctrl.step(p, cs, meas, cfg)
+        with plant_mod.storing(one):  # values the law reads in many places, stored once (plant.store)
+            cs_new, u_cmd, info = ctrl.step(p, cs, meas, cfg)
         e = info.e
         u_act = u_cmd
         if sens_on:
             e = jnp.concatenate([(x[0] - xd)[None], e[1:]])  # e1 of the true load angle
             u_act, sens_new = sensor_mod.actuate(scfg, sens_new, u_cmd)
         u = plant_mod.saturate(u_act, plant) / one  # the same bits, computed once (see _opaque_one)
-        xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist, pst, inv))
+        with plant_mod.storing(one):
+            xs_new = plant_mod.unstack(plant_mod.step(x, u, t, h, cfg.substeps, plant, dist, pst, inv))
         css_new = ctrl.split(cs_new)
         dyn_new = (css_new, sens_new) if sens_on else css_new
         ok = functools.reduce(jnp.logical_and, [jnp.abs(v) < cfg.div_bound for v in xs_new],
