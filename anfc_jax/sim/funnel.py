@@ -18,6 +18,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from .plant import store
+
 
 class FunnelEval(NamedTuple):
     F: jnp.ndarray  # nominal boundary F_i(t)
@@ -30,8 +32,14 @@ def boundary(t, phi0, phiinf, a) -> FunnelEval:
 
 
 def widen(beta, e, F, eps, decay):
-    """New widening β (see module docstring). decay = e^(−h/τ)."""
-    return jnp.maximum(jnp.maximum(beta * decay, jnp.abs(e) / (1.0 - eps) - F), 0.0)
+    """New widening β (see module docstring). decay = e^(−h/τ). Stored once per sample (``plant.store``):
+    F + β enters both transforms, the gain and the carry, and XLA:CPU copied β's chain (the surface e_i
+    and all it depends on) into ≈ 15 fusions. Not bitwise neutral everywhere: the copies differed in how
+    LLVM contracted |e|/(1 − ε) − F (an FMA in some), and the one stored value now agrees with some of
+    them: the default law's batched runs keep their bits, the printed law's move by ≤ 4.4e-11 (absolute, any
+    recorded quantity) over 3 s and
+    the single runs of `anfc reproduce` by an ulp (benchmarks/README.md, issue 17)."""
+    return store(jnp.maximum(jnp.maximum(beta * decay, jnp.abs(e) / (1.0 - eps) - F), 0.0))
 
 
 def transform(e, F_eff, eps):

@@ -40,8 +40,9 @@ def store(x):
     XLA:CPU's fusion copies a chain of cheap ops into every fusion that reads its result, but not a
     division (an op it does not duplicate), so the divided value is computed once and stored. Used where
     the optimised HLO showed a value recomputed in many fusions (rollout.py's ``_opaque_one`` for the
-    torque; the CTD stage derivatives, the plant's twist): ANFC float64 at B = 4096, arithmetic per run
-    and sample 2744 → 2540 (default law), 2153 → 1949 (printed law), results bitwise the same. The one is
+    torque; the CTD stage derivatives, the plant's twist, results bitwise the same; the funnel widening, see
+    ``funnel.widen``): ANFC float64 at B = 4096, arithmetic per run and sample 2744 → 2540 → 1786 (default
+    law), 2153 → 1949 → 1671 (printed law, without and with the widening). The one is
     a parameter of the loop, so XLA keeps the division (by a value it computes inside the loop, it turns
     x/1 into x·(1/1), a multiplication, and copies the chain again). No gradient flows into the one
     (stop_gradient), and the cotangent of x/1 is that of x divided by 1, exactly the same."""
