@@ -102,7 +102,7 @@ def _time_forward(preset, controller, B, T, dtype, repeats, section, n_res=None,
                  compile_seconds=compile_s, repeats=walls, cpu_seconds=cpu, diverged=n_div,
                  sensor="ideal" if cfg.sensor.ideal else sensor_name, law=law,
                  law_structure={"ref_ff": cfg.ref_ff, "inner_floor": cfg.inner_floor, "brake_ahead": cfg.brake_ahead,
-                                "ctd_m": cfg.ctd_m,
+                                "adapt_gate": cfg.adapt_gate, "brake": cfg.brake, "aw": cfg.aw, "ctd_m": cfg.ctd_m,
                                 "model_damping": cfg.model_damping, "model_backlash": cfg.model_backlash})
     log(f"  {section} jax {controller} {dtype} B={B} T={T} N={rec['reservoir_size']} dev={devices} "
         f"sensor={rec['sensor']} law={law}: "

@@ -378,6 +378,53 @@ def test_brake_ahead_takes_the_rest_budget_where_the_reference_comes_to_rest(def
     assert narrow(cfg, default.plant, ref).brake_ahead  # params unknown (traced): kept
 
 
+SWITCHED = ("aw", "adapt_gate", "brake")  # the static switches added after inner_floor and brake_ahead
+
+
+@pytest.mark.parametrize("name", SWITCHED)
+def test_narrow_leaves_a_switch_out_where_its_param_is_zero(default, name):
+    """rollout() compiles the saturation compensation (aw), the adaptation gate (adapt_gate) and the braking
+    curve (brake) only where some concrete param of that name is not 0; PID has none; traced params keep
+    them; the tuner's ``switches`` (its preset's values of both DSC tables) decide where params are traced."""
+    from anfc_jax.sim import controllers
+    cfg, ref = default.sim, references.paper_case("case1", default.ramp)
+    for controller in ("anfc", "anc"):
+        P = default.params(controller)
+        assert float(getattr(P, name)) > 0  # on in `default`
+        assert getattr(narrow(cfg, default.plant, ref, P), name)
+        assert not getattr(narrow(cfg, default.plant, ref, P._replace(**{name: 0.0})), name)
+        batch = jax.tree_util.tree_map(lambda *a: np.stack(a), P, P._replace(**{name: 0.0}))
+        assert getattr(narrow(cfg, default.plant, ref, batch), name)  # 0 in one run only: kept
+    assert not getattr(narrow(cfg, default.plant, ref, default.params("pid")), name)
+    assert getattr(narrow(cfg, default.plant, ref), name)  # params unknown (traced): kept
+    sw = controllers.dsc_switches(default)
+    assert getattr(narrow(cfg, default.plant, ref, switches=sw), name)
+    assert not getattr(narrow(cfg, default.plant, ref, switches={**sw, name: (0.0, 0.0)}), name)
+    assert getattr(narrow(cfg, default.plant, ref, switches={**sw, name: (0.0, 1.0)}), name)  # ANC's on: kept
+    if name == "brake":  # the reference preview serves the braking curve only: it goes with it
+        assert not narrow(cfg, default.plant, ref, default.params("anfc")._replace(brake=0.0)).brake_ahead
+
+
+@pytest.mark.parametrize("controller", ["anfc", "anc"])
+def test_switches_left_out_give_the_bits_of_the_switches_at_zero(default, controller):
+    """The printed law (aw, adapt_gate, brake, inner_floor, brake_ahead and ff at 0) on paper case 1 over 1 s,
+    compiled with the static switches narrowed off (rollout's program) and with the saturation compensation,
+    the gate and the braking curve compiled in at their params' 0: every output leaf bitwise equal."""
+    from anfc_jax.sim.rollout import make_rollout
+    P = default.params(controller)._replace(aw=0.0, adapt_gate=0.0, brake=0.0, inner_floor=0.0, brake_ahead=0.0,
+                                            ff=0.0)
+    ref = references.paper_case("case1", default.ramp)
+    off = narrow(default.sim.replace(horizon=1.0), default.plant, ref, P)
+    assert not (off.aw or off.adapt_gate or off.brake or off.inner_floor or off.brake_ahead)
+    on = off.replace(aw=True, adapt_gate=True, brake=controller == "anfc")  # ANC: no braking curve either way
+    x0 = jnp.zeros(4)
+    a, b = (make_rollout(controller, c)(P, default.plant, ref, default.spec, x0) for c in (off, on))
+    la, lb = jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for (path, u), v in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v), err_msg=jax.tree_util.keystr(path))
+
+
 def test_model_backlash_is_inverted_in_alpha2_and_cancelled_in_u(default):
     """One ANFC step by hand (derivation §4g, [model] alpha and r): at rest on a resting reference (e1 = e2 = 0,
     α1 = v2 = 0) with the CTDs at 0, α2 = x1 + g(y) where y = −(J_l/k)·Ŵ1ᵀΦ is the linear design's twist, so

@@ -17,7 +17,7 @@ import pytest
 
 from anfc_jax.config import presets
 from anfc_jax.experiments import families
-from anfc_jax.sim import references, rollout
+from anfc_jax.sim import controllers, references, rollout
 from anfc_jax.sim.params import PlantStructure
 from tuning import config, data, loss as loss_mod, optimize, problem, study as study_mod
 from tuning.engine import Engine
@@ -122,6 +122,7 @@ def test_static_structure_covers_every_case_of_the_stream():
     assert full.chirp and not full.model_damping  # default: c_s = 0 in [plant] and [model]
     assert full.inner_floor  # default: [anfc] inner_floor = 1, the law's floor terms kept
     assert full.brake_ahead  # default: [anfc] brake_ahead = 0.15 s, the reference evaluated ahead too
+    assert full.adapt_gate and full.brake and full.aw  # default: the gate, the braking curve, the compensation on
     assert not full.model_backlash  # default: [model] alpha = 0, the law's backlash terms left out (§4g)
     some = data.training_stream(pre, 0, H, families=("sine", "multisine"), kinds=("nominal", "perturbed"))
     narrow = data.structure(cfg, some)
@@ -130,11 +131,11 @@ def test_static_structure_covers_every_case_of_the_stream():
     assert not narrow.chirp
     for step in range(5):  # every later batch fits the probed structure
         c = some.batch(step, 4)
-        assert rollout.narrow(cfg, c.plants, c.refs, model=pre.model, inner_floor=pre.anfc.inner_floor,
-                              brake_ahead=pre.anfc.brake_ahead) == narrow
+        assert rollout.narrow(cfg, c.plants, c.refs, model=pre.model, switches=controllers.dsc_switches(pre)) == narrow
     # paper: [anfc] inner_floor = 0 and brake_ahead = 0, the law's floor terms and the look-ahead left out
     paper = data.structure(cfg, data.training_stream(presets.get("paper"), 0, H))
     assert not paper.inner_floor and not paper.brake_ahead
+    assert not paper.adapt_gate and not paper.brake and not paper.aw  # the print: none of them (both DSC tables)
     damped = data.structure(cfg, data.training_stream(presets.get("heavy"), 0, H))  # c_s > 0 in both tables
     assert damped.plant_structure.shaft_damping and damped.model_damping
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from anfc_jax.experiments import families, plant_draws
 from anfc_jax.experiments.engine import run_sensors
-from anfc_jax.sim import ref_table, references
+from anfc_jax.sim import controllers, ref_table, references
 from anfc_jax.sim.rollout import narrow
 from anfc_jax.sim.trees import batch_size, pad_rows
 
@@ -150,8 +150,7 @@ def structure(cfg, stream: Stream):
     structure depends only on its kind and a reference's chirp only on its family, so the
     probe covers them all."""
     p = stream.probe()
-    return narrow(cfg, p.plants, p.refs, model=stream.preset.model, inner_floor=stream.preset.anfc.inner_floor,
-                  brake_ahead=stream.preset.anfc.brake_ahead)
+    return narrow(cfg, p.plants, p.refs, model=stream.preset.model, switches=controllers.dsc_switches(stream.preset))
 
 
 def training_stream(preset, seed: int, horizon: float, fixed: bool = False, **kw) -> Stream:

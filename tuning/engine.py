@@ -105,8 +105,7 @@ class Engine:
         sim = preset.sim.replace(record=False, remat=False)
         self.cfg_train = data.structure(sim.replace(horizon=float(s.horizon)), self.stream)
         self.cfg_val = narrow(sim.replace(horizon=float(s.val_horizon)), self.val_cases.plants, self.val_cases.refs,
-                              model=preset.model, inner_floor=preset.anfc.inner_floor,
-                              brake_ahead=preset.anfc.brake_ahead)
+                              model=preset.model, switches=controllers.dsc_switches(preset))
         self.val_cost = s.val_n * s.val_horizon / s.horizon  # one validation, in training-horizon rollouts
         self.state: dict = {"validations": [], "best": None, "rollouts": {}}
         self._budget = (math.inf, 0.0)  # (ratio, floor per second) of the per-run effort budgets

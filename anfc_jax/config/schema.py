@@ -69,6 +69,9 @@ RULES: dict = {
         "ref_ff": flag(stored=False, doc="derived from the DSC controller's ref_ff by rollout (static structure)"),
         "inner_floor": flag(stored=False, doc="derived from the DSC controller's inner_floor by rollout (static structure)"),
         "brake_ahead": flag(stored=False, doc="derived from the DSC controller's brake_ahead by rollout (static structure)"),
+        "adapt_gate": flag(stored=False, doc="derived from the DSC controllers' adapt_gate by rollout (static structure)"),
+        "brake": flag(stored=False, doc="derived from the DSC controller's brake by rollout (static structure)"),
+        "aw": flag(stored=False, doc="derived from the DSC controllers' aw by rollout (static structure)"),
         "demand": flag(stored=False, doc="set by `anfc compare --demand` (over-limit metrics; static structure)"),
     },
     PlantParams: {

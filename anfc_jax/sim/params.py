@@ -171,6 +171,12 @@ class SimConfig:
     # concrete params.inner_floor is 0, the tuner when its preset's is: the program before the switch existed)
     brake_ahead: bool = True  # the loop evaluates ẋ_d, ẍ_d at t + params.brake_ahead for the DSC law's braking budget
     # (§4f; rollout() drops it where every concrete params.brake_ahead is 0, the tuner where its preset's is)
+    adapt_gate: bool = True  # the DSC laws have the adaptation gate's terms (§4d, with adapt_leak's relaxation:
+    # rollout() drops them where every concrete params.adapt_gate is 0, the tuner where its preset's are)
+    brake: bool = True  # the ANFC law has the braking curve (§4f, with brake_gate's and brake_ahead's terms;
+    # rollout() drops it where every concrete params.brake is 0, the tuner where its preset's is)
+    aw: bool = True  # the DSC laws have the saturation compensation (§4b: the χ system and the adaptation drives
+    # at ē = e − χ; without it χ stays 0, ē = e; rollout() drops it where every concrete params.aw is 0)
     demand: bool = False  # the loop evaluates the rigid-body torque demand of the reference at every sample
     # and adds the over-limit metrics (metrics.demand_*; `anfc compare --demand`)
 

@@ -276,8 +276,12 @@ def trim_reference(ref):
                         move_dx=take(ref.move_dx, keep_m))
 
 
-def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inner_floor=None,
-           brake_ahead=None) -> SimConfig:
+# The DSC laws' switches that have a static SimConfig flag of the same name: a param of that name that is 0
+# in every run leaves their terms out of the program (narrow; the flags' defaults keep them)
+SWITCHES = ("aw", "adapt_gate", "brake", "inner_floor", "brake_ahead")
+
+
+def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, switches=None) -> SimConfig:
     """``cfg`` with the static structure of concrete ``plant``, ``ref`` and controller ``params``
     (one run or a stacked batch): plant terms and the reference's chirp that are exactly zero
     in every run are left out of the program, which gives the same bits (x + 0·y = x); a CTD
@@ -287,10 +291,13 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inn
     before c_s existed (with them and c_s = 0 the law differs by an ulp now and then, since the
     compiler contracts the other terms differently); likewise its backlash (model alpha = 0 in every
     run: the law's backlash terms left out, derivation §4g). Traced values (inside jit, vmap or grad)
-    keep the generic structure; a structure already narrowed is kept. The DSC law's ``inner_floor``
-    terms are left out where every concrete ``params.inner_floor`` (or ``inner_floor``, where the
-    params will be traced) is 0, and for params without the field (PID); so is the reference preview
-    of ``brake_ahead`` (the loop's second reference evaluation)."""
+    keep the generic structure; a structure already narrowed is kept. The DSC laws' switches
+    (``SWITCHES``: the saturation compensation ``aw``, the adaptation gate ``adapt_gate``, the braking
+    curve ``brake``, the ``inner_floor`` terms, the reference preview of ``brake_ahead``, the loop's
+    second reference evaluation) are each left out where every concrete value of the params' field of
+    that name (or of ``switches[name]``, where the params will be traced, as in the tuner:
+    ``controllers.dsc_switches(preset)``) is 0, and for params without the field (PID); the preview
+    also goes with the braking curve, the only term that reads it."""
     if cfg.plant_structure == GENERIC:
         cfg = cfg.replace(plant_structure=plant_mod.structure_of(plant))
     mdl = getattr(params, "model", None) if model is None else model
@@ -302,14 +309,13 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, inn
         cfg = cfg.replace(chirp=False)
     if cfg.ctd_m is None and _all_equal(getattr(params, "m", None), ctd_mod.SQRT_CHAIN_M):
         cfg = cfg.replace(ctd_m=ctd_mod.SQRT_CHAIN_M)
-    if cfg.inner_floor:
-        floor = inner_floor if inner_floor is not None else getattr(params, "inner_floor", None if params is None else 0.0)
-        if _all_equal(floor, 0.0):
-            cfg = cfg.replace(inner_floor=False)
-    if cfg.brake_ahead:
-        ahead = brake_ahead if brake_ahead is not None else getattr(params, "brake_ahead", None if params is None else 0.0)
-        if _all_equal(ahead, 0.0):
-            cfg = cfg.replace(brake_ahead=False)
+    for name in SWITCHES:
+        if getattr(cfg, name):
+            value = switches[name] if switches and name in switches else getattr(params, name, None if params is None else 0.0)
+            if _all_equal(value, 0.0):
+                cfg = cfg.replace(**{name: False})
+    if not cfg.brake and cfg.brake_ahead:
+        cfg = cfg.replace(brake_ahead=False)
     if cfg.ref_ff is None:
         ff = getattr(params, "ff", None)
         for value, mode in zip((0.0, 1.0), REF_FF):

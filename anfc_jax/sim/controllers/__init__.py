@@ -67,6 +67,15 @@ def dsc_params(preset, which: str) -> DSCParams:
         esn=make_esn(e.n, e.seed, e.rho, e.input_gain, e.input_scale, e.C, e.leak), model=preset.model)
 
 
+def dsc_switches(preset) -> dict:
+    """{name: (ANFC's value, ANC's)} of the DSC laws' static switches (``rollout.SWITCHES``) in ``preset``:
+    ``rollout.narrow(..., switches=)`` where the params will be traced (the tuner), so that a switch is left
+    out only where both DSC controllers have it at 0."""
+    from ..rollout import SWITCHES
+    both = dsc_params(preset, "anfc"), dsc_params(preset, "anc")
+    return {name: tuple(getattr(p, name) for p in both) for name in SWITCHES}
+
+
 REGISTRY: dict[str, Entry] = {}
 
 

@@ -28,7 +28,8 @@ class _Law(NamedTuple):
     g4: Any
     beta: Any  # (4,)
     c: Any  # (4,) 1/s, small-signal gain of each surface (decay rate of χ_i)
-    gate: Any  # (2,) the §4d gate of the drives of Ŵ1 and Ŵ2 (1 inside (1 − ε)·F_i; its leak is 1 − gate, §4f)
+    gate: Any  # (2,) the §4d gate of the drives of Ŵ1 and Ŵ2 (1 inside (1 − ε)·F_i; its leak is 1 − gate, §4f);
+    # None without the gate's terms (SimConfig.adapt_gate off: the gate is 1 everywhere, no leak)
 
 
 REST_SHARE = 0.05  # brake_ahead: the reference counts as at rest where its rigid-body load is below this share of u_max
@@ -51,7 +52,9 @@ def ff_mode(p: DSCParams, cfg: SimConfig) -> str:
 def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig, funnel_on: bool) -> _Law:
     """The resolved DSC law of SPEC §4 for one sample; the adaptation drives use ē_i = e_i − χ_i (§4b),
     and, with ``adapt_gate``, only inside (1 − ε)·F_i (§4d); with ``brake_gate`` none while the braking
-    curve sets v1 (§4f)."""
+    curve sets v1 (§4f). The static switches of ``cfg`` (``aw``, ``adapt_gate``, ``brake``, ``inner_floor``,
+    ``brake_ahead``; rollout.narrow turns each off where its param is 0 in every run) leave their terms out:
+    the same values as with the switch on and the param at 0."""
     x1, x2, x3, x4 = meas.x[0], meas.x[1], meas.x[2], meas.x[3]
     mdl = p.model
     fe = funnel.boundary(meas.t, p.phi0, p.phiinf, p.a)  # ANC: only the gate's region (ANFC's funnels)
@@ -62,7 +65,9 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
 
     def gate(i, ebar):
         """1 inside |ē_i| <= (1 − ε)·F_i (nominal F_i), falling linearly to 0 at |ē_i| = F_i (§4d);
-        exactly 1 with adapt_gate = 0."""
+        exactly 1 with adapt_gate = 0; None (a factor left out) without the gate's terms (static)."""
+        if not cfg.adapt_gate:
+            return None
         F = fe.F[i]
         inside = jnp.clip((F - jnp.abs(ebar)) / (p.rec_eps * F), 0.0, 1.0)
         return 1.0 - p.adapt_gate * (1.0 - inside)
@@ -91,12 +96,14 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
 
     def surface(i, e):
         """(v_i, adaptation drive) such that ż_i = ξ_i·w_i (funnel) or ė_i = −k_i e_i (ANC)."""
-        ebar = e - chi[i]
+        # ē_i = e_i − χ_i; without the saturation compensation (static aw off) χ = 0 and ē_i = e_i
+        ebar = e - chi[i] if cfg.aw else e
         if not funnel_on:
             betas.append(jnp.zeros_like(e))
             gains.append(p.k[i] + jnp.zeros_like(e))
-            gates.append(gate(i, ebar))
-            return -p.k[i] * e, ebar * gates[-1]
+            g = gate(i, ebar)
+            gates.append(g)
+            return -p.k[i] * e, ebar if g is None else ebar * g
         F, Fdot = fe.F[i], fe.Fdot[i]
         b = funnel.widen(beta[i], e, F, p.rec_eps, decay) if cfg.recovery else jnp.zeros_like(e)
         betas.append(b)
@@ -104,13 +111,13 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         paper = cfg.gain_form == "paper"
         w = -p.k[i] * xi * z if paper else -p.k[i] * z
         one_z = 1.0 + jnp.abs(z)
-        zb, xib = funnel.transform(ebar, F + b, p.rec_eps)
+        zb, xib = funnel.transform(ebar, F + b, p.rec_eps) if cfg.aw else (z, xi)
         gains.append(((p.k[i] / (F + b) if paper else p.k[i]) - Fdot) / (F + b))
         v = (z * Fdot + w) / one_z
         # beyond (1 − ε)·F_i the bounded funnel law gets a floor at the surface's nominal small-signal gain c
         c = ((p.k[i] / F if paper else p.k[i]) - Fdot) / F
         beyond = jnp.abs(e) > (1.0 - p.rec_eps) * F
-        if i == 0:  # the braking curve (§4f)
+        if i == 0 and cfg.brake:  # the braking curve (§4f; static: rollout() leaves it out where every brake is 0)
             V = braking(e, c)
             on = beyond & (V > jnp.abs(v))
             braking_on.append(on)
@@ -122,8 +129,10 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         g = gate(i, ebar)
         gates.append(g)
         if braking_on:  # while the braking curve acts, e2..e4 are its own transient, not the unknown terms (§4f)
-            g = g * (1.0 - p.brake_gate * braking_on[0])
-        return v, xib * (1.0 + jnp.abs(zb)) * zb * g
+            brake_g = 1.0 - p.brake_gate * braking_on[0]
+            g = brake_g if g is None else g * brake_g
+        drive = xib * (1.0 + jnp.abs(zb)) * zb
+        return v, drive if g is None else drive * g
 
     # reference feed-forward (§4e): "ctd" takes ẋ_d from the first CTD and α̇1 (ẍ_d included) from
     # the second; "exact" takes ẋ_d and ẍ_d from the reference, the second CTD differentiates v1 only
@@ -163,7 +172,7 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
     if cfg.model_damping:
         u = u + mdl.c_s * (x4 - x2)
     return _Law(u, jnp.stack([e1, e2, e3, e4]), jnp.stack([meas.xd, in2, a2, a3]), g2, g4,
-                jnp.stack(betas), jnp.stack(gains), jnp.stack([gates[1], gates[3]]))
+                jnp.stack(betas), jnp.stack(gains), jnp.stack([gates[1], gates[3]]) if cfg.adapt_gate else None)
 
 
 def _chi_step(p: DSCParams, chi, c, du, h):
@@ -211,10 +220,13 @@ def _dsc_step(funnel_on: bool):
         # adapt_leak: where the §4d gate closes, Ŵ_j also relaxes to 0 with time constant τ = rec_tau (§4f), in
         # ANFC and ANC alike (ANC's own gate on ANFC's funnel regions, ANFC's rec_tau and adapt_leak: §4c);
         # a factor, exactly 1.0 where the gate is open or the leak off (bitwise neutral)
-        new_W = new_W * (1.0 - (cfg.h * p.adapt_leak / p.rec_tau) * (1.0 - law.gate))[:, None]
+        # (static adapt_gate off: the gate is 1 everywhere, the factor exactly 1, left out)
+        if cfg.adapt_gate:
+            new_W = new_W * (1.0 - (cfg.h * p.adapt_leak / p.rec_tau) * (1.0 - law.gate))[:, None]
         wnorm = jnp.sqrt(jnp.sum(jnp.square(s.W), axis=-1))
         du = jnp.clip(law.u, -meas.u_max, meas.u_max) - law.u
-        new_chi = _chi_step(p, s.chi, law.c, du, cfg.h)
+        # the compensating system (static aw off: χ stays at its initial zeros, ē = e in the law)
+        new_chi = _chi_step(p, s.chi, law.c, du, cfg.h) if cfg.aw else s.chi
         return DSCState(new_ctd, new_X, new_W, law.beta, new_chi), law.u, Info(law.e, wnorm)
     return step
 
