@@ -425,6 +425,25 @@ def test_switches_left_out_give_the_bits_of_the_switches_at_zero(default, contro
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v), err_msg=jax.tree_util.keystr(path))
 
 
+def test_switches_left_out_in_the_paper_preset_agree_to_rounding():
+    """The `paper` preset (gain_form "paper", every switch at 0) on paper case 2 over 2 s: with the saturation
+    compensation compiled in at aw = 0, XLA:CPU contracts the second funnel transform (on ē = e − 0) differently
+    from the first, an ulp now and then that the loop carries (2.3e-13 relative in e over 20 s, measured); the
+    gate and the braking curve are bitwise. So: every leaf within 1e-12 of its largest element."""
+    from anfc_jax.sim.rollout import make_rollout
+    pre = presets.get("paper")
+    ref, x0 = references.paper_case("case2", pre.ramp), jnp.zeros(4)
+    P = pre.params("anfc")
+    off = narrow(pre.sim.replace(horizon=2.0), pre.plant, ref, P)
+    assert not (off.aw or off.adapt_gate or off.brake or off.inner_floor or off.brake_ahead)
+    a, b = (make_rollout("anfc", c)(P, pre.plant, ref, pre.spec, x0)
+            for c in (off, off.replace(aw=True, adapt_gate=True, brake=True)))
+    for (path, u), v in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b)):
+        u, v = np.asarray(u, float), np.asarray(v, float)
+        np.testing.assert_allclose(u, v, rtol=0, atol=1e-12 * max(float(np.max(np.abs(u), initial=0.0)), 1e-300),
+                                   err_msg=jax.tree_util.keystr(path))
+
+
 def test_model_backlash_is_inverted_in_alpha2_and_cancelled_in_u(default):
     """One ANFC step by hand (derivation §4g, [model] alpha and r): at rest on a resting reference (e1 = e2 = 0,
     α1 = v2 = 0) with the CTDs at 0, α2 = x1 + g(y) where y = −(J_l/k)·Ŵ1ᵀΦ is the linear design's twist, so
