@@ -140,6 +140,11 @@ class PlantStructure(NamedTuple):
 GENERIC = PlantStructure()
 
 
+# The DSC laws' switches that have a static SimConfig flag of the same name: a param of that name that is 0
+# in every run leaves their terms out of the program (rollout.narrow; the flags' defaults keep them)
+SWITCHES = ("aw", "adapt_gate", "brake", "inner_floor", "brake_ahead")
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Static structure of a run: changing any field recompiles."""

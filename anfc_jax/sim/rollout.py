@@ -30,7 +30,7 @@ from . import ctd as ctd_mod, funnel, metrics, plant as plant_mod, references, s
 from . import controllers
 from .controllers import Measurement
 from .controllers.dsc import dsc_initial_errors
-from .params import GENERIC, REF_FF, FunnelParams, PlantParams, SimConfig
+from .params import GENERIC, REF_FF, SWITCHES, FunnelParams, PlantParams, SimConfig
 
 
 class Record(NamedTuple):
@@ -276,11 +276,6 @@ def trim_reference(ref):
                         move_dx=take(ref.move_dx, keep_m))
 
 
-# The DSC laws' switches that have a static SimConfig flag of the same name: a param of that name that is 0
-# in every run leaves their terms out of the program (narrow; the flags' defaults keep them)
-SWITCHES = ("aw", "adapt_gate", "brake", "inner_floor", "brake_ahead")
-
-
 def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, switches=None) -> SimConfig:
     """``cfg`` with the static structure of concrete ``plant``, ``ref`` and controller ``params``
     (one run or a stacked batch): plant terms and the reference's chirp that are exactly zero
@@ -292,7 +287,7 @@ def narrow(cfg: SimConfig, plant: PlantParams, ref, params=None, model=None, swi
     compiler contracts the other terms differently); likewise its backlash (model alpha = 0 in every
     run: the law's backlash terms left out, derivation §4g). Traced values (inside jit, vmap or grad)
     keep the generic structure; a structure already narrowed is kept. The DSC laws' switches
-    (``SWITCHES``: the saturation compensation ``aw``, the adaptation gate ``adapt_gate``, the braking
+    (``params.SWITCHES``: the saturation compensation ``aw``, the adaptation gate ``adapt_gate``, the braking
     curve ``brake``, the ``inner_floor`` terms, the reference preview of ``brake_ahead``, the loop's
     second reference evaluation) are each left out where every concrete value of the params' field of
     that name (or of ``switches[name]``, where the params will be traced, as in the tuner:

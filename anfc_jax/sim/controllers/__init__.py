@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from ..esn import make_esn
-from ..params import REF_FF, DSCParams
+from ..params import REF_FF, SWITCHES, DSCParams
 from . import dsc, pid
 from .base import Controller, Info, Measurement
 
@@ -68,10 +68,9 @@ def dsc_params(preset, which: str) -> DSCParams:
 
 
 def dsc_switches(preset) -> dict:
-    """{name: (ANFC's value, ANC's)} of the DSC laws' static switches (``rollout.SWITCHES``) in ``preset``:
+    """{name: (ANFC's value, ANC's)} of the DSC laws' static switches (``params.SWITCHES``) in ``preset``:
     ``rollout.narrow(..., switches=)`` where the params will be traced (the tuner), so that a switch is left
     out only where both DSC controllers have it at 0."""
-    from ..rollout import SWITCHES
     both = dsc_params(preset, "anfc"), dsc_params(preset, "anc")
     return {name: tuple(getattr(p, name) for p in both) for name in SWITCHES}
 
