@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from ..esn import make_esn
-from ..params import REF_FF, DSCParams
+from ..params import REF_FF, SWITCHES, DSCParams
 from . import dsc, pid
 from .base import Controller, Info, Measurement
 
@@ -65,6 +65,14 @@ def dsc_params(preset, which: str) -> DSCParams:
         brake=float(f.brake), brake_gate=float(f.brake_gate),
         adapt_leak=float(f.adapt_leak), inner_floor=float(f.inner_floor), brake_ahead=float(f.brake_ahead), ff=float(REF_FF.index(s.ref_ff)),
         esn=make_esn(e.n, e.seed, e.rho, e.input_gain, e.input_scale, e.C, e.leak), model=preset.model)
+
+
+def dsc_switches(preset) -> dict:
+    """{name: (ANFC's value, ANC's)} of the DSC laws' static switches (``params.SWITCHES``) in ``preset``:
+    ``rollout.narrow(..., switches=)`` where the params will be traced (the tuner), so that a switch is left
+    out only where both DSC controllers have it at 0."""
+    both = dsc_params(preset, "anfc"), dsc_params(preset, "anc")
+    return {name: tuple(getattr(p, name) for p in both) for name in SWITCHES}
 
 
 REGISTRY: dict[str, Entry] = {}
