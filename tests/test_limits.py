@@ -1,6 +1,7 @@
 """At the limits (issue 19): the C³ ramp-in, the exact reference feed-forward, the adaptation gate and the
 braking curve of the DSC laws (docs/derivation.md §4d–4f), and the torque-demand axis of ``anfc compare``."""
 import dataclasses
+import functools
 import json
 import os
 
@@ -312,12 +313,12 @@ def test_braking_curve_is_linear_below_its_knee():
     assert (1.0 - eps) * F1 < 0.9 * knee  # the linear part of the curve is reachable beyond (1 − ε)·F1
     n = P.esn.W_unit.shape[0]
 
-    @jax.jit
-    def v1(params, x1):
+    @functools.partial(jax.jit, static_argnums=2)
+    def v1(params, x1, brake_on=True):
         meas = Measurement(jnp.asarray(t), jnp.stack([x1, 0.0, x1, 0.0]), jnp.asarray(0.0), jnp.asarray(0.0),
                            jnp.asarray(u_max), jnp.asarray(0.0))
         s = DSCState(jnp.zeros((4, 2)), jnp.zeros(n), jnp.zeros((2, n)), jnp.zeros(4), jnp.zeros(4))
-        e = ANFC.step(params, s, meas, cfg)[2].e
+        e = ANFC.step(params, s, meas, cfg if brake_on else cfg.replace(brake=False))[2].e
         return e[0], -e[1]
 
     for sign in (1.0, -1.0):
@@ -327,6 +328,9 @@ def test_braking_curve_is_linear_below_its_knee():
         assert got == pytest.approx(-c * e1, rel=1e-9)
         funnel_law = float(v1(P._replace(brake=0.0), e1)[1])
         assert funnel_law == pytest.approx(-sign * (1.0 - eps) * (k1 - F1dot), rel=1e-9)
+        # the static switch off (rollout.narrow where every brake is 0) gives the same: no curve, and no inner
+        # floor on surface 1 either (inner_floor is on in `realistic`; it is for surfaces 2-4)
+        assert float(v1(P._replace(brake=0.0), e1, False)[1]) == funnel_law
         assert abs(got) > 1.05 * abs(funnel_law)  # the old law (V = 0 below the knee) is measurably weaker
         e1 = sign * 3.0 * knee  # beyond the knee: the square-root branch
         assert float(v1(P, e1)[1]) == pytest.approx(-sign * np.sqrt(2.0 * a * abs(e1) - (a / c) ** 2), rel=1e-9)

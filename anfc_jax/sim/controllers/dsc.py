@@ -117,11 +117,13 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         # beyond (1 − ε)·F_i the bounded funnel law gets a floor at the surface's nominal small-signal gain c
         c = ((p.k[i] / F if paper else p.k[i]) - Fdot) / F
         beyond = jnp.abs(e) > (1.0 - p.rec_eps) * F
-        if i == 0 and cfg.brake:  # the braking curve (§4f; static: rollout() leaves it out where every brake is 0)
-            V = braking(e, c)
-            on = beyond & (V > jnp.abs(v))
-            braking_on.append(on)
-            v = jnp.where(on, -jnp.sign(e) * V, v)
+        if i == 0:  # the braking curve (§4f; static: rollout() leaves it out where every brake is 0); never the
+            # inner floor, which is for surfaces 2-4 only
+            if cfg.brake:
+                V = braking(e, c)
+                on = beyond & (V > jnp.abs(v))
+                braking_on.append(on)
+                v = jnp.where(on, -jnp.sign(e) * V, v)
         elif cfg.inner_floor:  # inner_floor: the linear law c·|e| (§4f); static: rollout() leaves these terms
             # out where every concrete params.inner_floor is 0
             lin = c * jnp.abs(e)
