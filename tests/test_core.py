@@ -524,3 +524,29 @@ def test_static_ctd_exponent_matches_the_traced_one(default, loop_cfg):
     first = int(round(0.5 / cfg.h))  # the first 0.5 s: later, the loop amplifies ulps (≈ 1e8 over 2 s)
     diff = np.max(np.abs(np.asarray(a.record.x)[:first] - np.asarray(b.record.x)[:first]))
     assert 0 < diff <= 1e-12  # different arithmetic (not bitwise), ulp-level
+
+
+def test_store_is_per_thread():
+    """``plant.storing`` holds its opaque one per thread: the batch engine traces its devices' programs in
+    threads side by side, and a thread not tracing a closed-loop step must see ``store`` as the identity."""
+    import threading
+
+    from anfc_jax.sim import plant as plant_mod
+
+    seen = {}
+    inside, done = threading.Event(), threading.Event()
+
+    def other():
+        inside.wait()
+        seen["other"] = plant_mod.store(3.0)
+        done.set()
+
+    t = threading.Thread(target=other)
+    t.start()
+    with plant_mod.storing(2.0):  # a stand-in one (2, so that a shared stack would show in the value)
+        seen["here"] = plant_mod.store(3.0)
+        inside.set()
+        done.wait()
+    t.join()
+    assert seen == {"here": 1.5, "other": 3.0}
+    assert plant_mod.store(3.0) == 3.0

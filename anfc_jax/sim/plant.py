@@ -6,6 +6,7 @@ State x = [θl, θ̇l, θm, θ̇m]. The motor torque u is held constant over a c
 from __future__ import annotations
 
 import contextlib
+import threading
 from typing import NamedTuple
 
 import jax
@@ -18,7 +19,15 @@ from .params import GENERIC, PlantParams, PlantStructure
 _DIST = ("dl_const", "dl_amp", "dl_step", "dm_const", "dm_amp", "dm_step")
 
 
-_ONES: list = []  # the opaque exact ones of the closed-loop steps being traced (``storing``), innermost last
+class _Ones(threading.local):
+    """The opaque exact ones of the closed-loop steps being traced (``storing``), innermost last; one
+    stack per thread: the batch engine traces and compiles its devices' programs in threads side by side."""
+
+    def __init__(self):
+        self.stack = []
+
+
+_ONES = _Ones()
 
 
 @contextlib.contextmanager
@@ -27,11 +36,11 @@ def storing(one):
     computed before the time loop (``rollout._opaque_one``). ``rollout.closed_loop``'s step traces the
     controller and the plant under it; elsewhere (a plant step of its own, ``anfc identify``, a controller's
     initial state) ``store`` is the identity and the program is as before."""
-    _ONES.append(one)
+    _ONES.stack.append(one)
     try:
         yield
     finally:
-        _ONES.pop()
+        _ONES.stack.pop()
 
 
 def store(x):
@@ -46,7 +55,7 @@ def store(x):
     a parameter of the loop, so XLA keeps the division (by a value it computes inside the loop, it turns
     x/1 into x·(1/1), a multiplication, and copies the chain again). No gradient flows into the one
     (stop_gradient), and the cotangent of x/1 is that of x divided by 1, exactly the same."""
-    return x / _ONES[-1] if _ONES else x
+    return x / _ONES.stack[-1] if _ONES.stack else x
 
 
 def structure_of(plant: PlantParams) -> PlantStructure:
