@@ -41,8 +41,8 @@ def law_params(preset, controller, law="default"):
 def _sim(preset, T, controller="anfc", law="default", **kw):
     """The preset's SimConfig over T steps narrowed to the structure of the preset's plant, of the
     sine workload (no chirp) and of ``controller``'s params under ``law`` (static m = 0.5; the
-    printed law's static switches: the CTD feed-forward, no inner floor; None: m stays a
-    parameter), as ``rollout()`` / ``batch_rollout()`` and the batch engine run it."""
+    printed law's static switches: the CTD feed-forward and every switch of ``params.SWITCHES`` off; None: m
+    stays a parameter), as ``rollout()`` / ``batch_rollout()`` and the batch engine run it."""
     from anfc_jax.sim.rollout import narrow
     from common import sine_batch
     # model=: where the params are traced (controller None), the preset's model still decides the law's c_s and
@@ -86,6 +86,7 @@ def _with_sensor(preset, name):
 def _time_forward(preset, controller, B, T, dtype, repeats, section, n_res=None, devices=1, shard=None,
                   sensor_name=None, law="default"):
     import jax
+    from anfc_jax.sim.params import SWITCHES
     from common import jax_sync, record, time_calls
     cfg = _sim(preset, T, controller, law)
     args = _forward_args(preset, controller, B, dtype, law)
@@ -101,9 +102,9 @@ def _time_forward(preset, controller, B, T, dtype, repeats, section, n_res=None,
     rec = record(section, "jax", controller, dtype, B, T, n_res or preset.esn.n, devices, med,
                  compile_seconds=compile_s, repeats=walls, cpu_seconds=cpu, diverged=n_div,
                  sensor="ideal" if cfg.sensor.ideal else sensor_name, law=law,
-                 law_structure={"ref_ff": cfg.ref_ff, "inner_floor": cfg.inner_floor, "brake_ahead": cfg.brake_ahead,
-                                "adapt_gate": cfg.adapt_gate, "brake": cfg.brake, "aw": cfg.aw, "ctd_m": cfg.ctd_m,
-                                "model_damping": cfg.model_damping, "model_backlash": cfg.model_backlash})
+                 law_structure={"ref_ff": cfg.ref_ff, **{name: getattr(cfg, name) for name in SWITCHES},
+                                "ctd_m": cfg.ctd_m, "model_damping": cfg.model_damping,
+                                "model_backlash": cfg.model_backlash})
     log(f"  {section} jax {controller} {dtype} B={B} T={T} N={rec['reservoir_size']} dev={devices} "
         f"sensor={rec['sensor']} law={law}: "
         f"{med:.3f} s, {rec['steps_per_second']:.3g} steps/s (compile {compile_s:.1f} s)")
