@@ -84,10 +84,14 @@ def shard_run(n_dev: int) -> dict:
 
     assert len(jax.devices()) == n_dev, jax.devices()
     p = presets.load("default")
-    cfg = p.sim.replace(horizon=0.3, transient=0.1, record=False)
+    # tests/test_compare.py's compare (--horizon 0.5, transient 0.25 = horizon/2, shards of 8): five
+    # cases, one of every family on the nominal plant, are the static structure of its chunks, so
+    # device 0's program is that compare's ANFC program (the session's compilation cache holds it
+    # for whichever of the two files runs second)
+    cfg = p.sim.replace(horizon=0.5, transient=0.25, record=False)
     idx = np.arange(5)  # odd: padded to a multiple of the device count
-    refs, _ = families.generate(idx, families.FAMILIES, 1, 0.3, 1.0)
-    plants, _ = plant_draws.generate(idx, plant_draws.PLANT_KINDS, p.plant, 20.0, 1, 0.3, 5)
+    refs, _ = families.generate(idx, families.FAMILIES, 1, 0.5, 1.0)
+    plants, _ = plant_draws.generate(idx, plant_draws.PLANT_KINDS, p.plant, 20.0, 1, 0.5, 5)
     out = {}
     ran = []  # (device id, shards) of every per-device dispatch
     run_shards = engine._run_shards

@@ -115,11 +115,15 @@ def test_invalid_points_are_reported(params, needle):
     assert needle in str(exc.value)
 
 
+# horizon, families and shard width (chunk 3 -> shards of 8) of tests/test_multiprocess.py's compare
+# (--horizon 0.2, --families sine,p2p, --chunk 2, nominal and perturbed plants: the same static
+# structure as these points' plants): this sweep's ANFC and PID programs are that compare's, which
+# its subprocesses have written to the session's compilation cache, loaded here instead of compiled
 CONFIG = """
 controllers = ["anfc", "pid"]
 n_refs = 2
-horizon = 0.3
-families = ["sine", "multisine"]
+horizon = 0.2
+families = ["sine", "p2p"]
 seed = 2
 [params]
 "anfc.k[0]" = [0.8, 3.0]
@@ -164,9 +168,9 @@ def test_sweep_end_to_end(sweep_run):
     dsc = p.params("anfc")
     dsc = dsc._replace(k=np.array([3.0, *np.asarray(dsc.k)[1:]]))
     plant = p.plant._replace(alpha=0.02, r=p.plant.r * p.plant.alpha / 0.02)
-    refs, _ = families.generate([1], ("sine", "multisine"), 2, 0.3, p.ramp)
+    refs, _ = families.generate([1], ("sine", "p2p"), 2, 0.2, p.ramp)
     ref = type(refs)(*[np.asarray(x)[0] for x in refs])
-    m = rollout("anfc", dsc, plant, ref, p.spec, p.sim.replace(horizon=0.3, transient=0.15, record=False)).metrics
+    m = rollout("anfc", dsc, plant, ref, p.spec, p.sim.replace(horizon=0.2, transient=0.1, record=False)).metrics
     row = by[("anfc", 3, 1)]
     assert row["plant.alpha"] == 0.02 and row["anfc.k[0]"] == 3.0
     assert row["max_abs_e1"] == pytest.approx(float(m["max_abs_e1"]), rel=1e-9)
