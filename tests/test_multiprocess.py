@@ -173,17 +173,21 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env,
 
 # The data-parallel tuning step on PID's job: the batch sharding and the collectives are the same for
 # every controller (tuning/problem.py shard_batch), and PID's gradient compiles in seconds where
-# ANFC's takes ~25 s (compiled three times here: one device in this process, two devices in a
-# subprocess, two processes).
+# ANFC's takes ~25 s (compiled for one device in this process, two devices in a subprocess, two
+# processes). The training job is the study's --quick PID job (tests/test_tuning_objective.py's
+# _job("pid"): its horizon, batch and parameter space; the validation set is not in the training
+# objective), so the one-device gradient is the program that file compiles first and writes to the
+# session's compilation cache, loaded here.
 GRAD_JOB = r"""
 def grad_job(n_dev):
     import jax
     import numpy as np
-    from tuning import config, problem
+    from tuning import config, problem, study
     from tuning.engine import Engine
     assert jax.device_count() == n_dev, jax.devices()
-    c = config.TuneConfig(preset="default", controller="pid", horizon=0.2, batch=4, init="start", val_n=1,
-                          val_horizon=0.2)
+    q = study.QUICK
+    c = config.TuneConfig(preset="default", controller="pid", params="kp,ki,kd,kv,ka", horizon=q["train_horizon"],
+                          batch=q["train_batch"], init="start", val_n=1, val_horizon=0.2)  # no validation here
     s = config.validate(c)
     pre = s.preset
     eng = Engine(pre, s.settings, log=lambda *_: None, progress=False)

@@ -70,6 +70,25 @@ def _recorded(params, cases, spec):
     return rollout.batch_rollout("anfc", rcfg, params, cases.plants, cases.refs, spec, axes=(None, 0, 0, None))
 
 
+# ------------------------------------------------------------------ first: the PID gradient
+
+@pytest.mark.slow
+def test_two_level_checkpointing_gives_the_same_gradient():
+    """Segments of 70 samples, each checkpointed (tuning/loss_scan.py), give the one-level gradient.
+    On PID's job: the segmenting wraps the loop's whole carry, the same for every controller, and
+    PID's two gradient programs compile in seconds where ANFC's segmented one took a minute here.
+    First in the file: its one-level gradient is tests/test_multiprocess.py's one-device gradient,
+    which that file (on the other xdist worker) then finds in the session's compilation cache."""
+    s, eng, obj, u = _job("pid")
+    cases = eng.train_batch(0)
+    (L, _), g = obj.value_and_grad(u, cases)
+    seg = problem.make_objective(s.space, obj.static.cfg, s.settings.lc, obj.base, obj.spec, segment=70)
+    assert seg.static.segment == 70 and seg.static.cfg.n_steps == 500  # 7 segments of 70 samples and a tail of 10
+    (L2, _), g2 = seg.value_and_grad(u, cases)
+    assert float(L2) == pytest.approx(float(L), rel=1e-13)
+    np.testing.assert_allclose(np.asarray(g2), np.asarray(g), rtol=1e-10)
+
+
 # ------------------------------------------------------------------ the case streams
 
 def test_streams_are_pure_functions_of_seed_step_and_index():
@@ -266,21 +285,6 @@ def test_gradient_matches_central_finite_differences():
     # entry is >= 0.049 here (measured rel. error <= 1e-6), so rtol decides them
     noise = 16 * np.finfo(float).eps * max(abs(float(L)), 1.0) / (2 * eps)
     np.testing.assert_allclose(np.asarray(g)[idx], fd, rtol=1e-5, atol=noise)
-
-
-@pytest.mark.slow
-def test_two_level_checkpointing_gives_the_same_gradient():
-    """Segments of 70 samples, each checkpointed (tuning/loss_scan.py), give the one-level gradient.
-    On PID's job: the segmenting wraps the loop's whole carry, the same for every controller, and
-    PID's two gradient programs compile in seconds where ANFC's segmented one took a minute here."""
-    s, eng, obj, u = _job("pid")
-    cases = eng.train_batch(0)
-    (L, _), g = obj.value_and_grad(u, cases)
-    seg = problem.make_objective(s.space, obj.static.cfg, s.settings.lc, obj.base, obj.spec, segment=70)
-    assert seg.static.segment == 70 and seg.static.cfg.n_steps == 500  # 7 segments of 70 samples and a tail of 10
-    (L2, _), g2 = seg.value_and_grad(u, cases)
-    assert float(L2) == pytest.approx(float(L), rel=1e-13)
-    np.testing.assert_allclose(np.asarray(g2), np.asarray(g), rtol=1e-10)
 
 
 @pytest.mark.slow
