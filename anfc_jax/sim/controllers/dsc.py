@@ -73,11 +73,13 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         return 1.0 - p.adapt_gate * (1.0 - inside)
 
     def braking(e, c):
-        """V(|e|): the load-speed correction of a proximate time-optimal law, √(2a|e| − (a/c)²) beyond the
-        knee |e| > a/c² and c·|e| below it (C¹ at the knee; 0 where a = 0), whose braking a is the share
+        """(V(|e|), rest): the load-speed correction of a proximate time-optimal law, √(2a|e| − (a/c)²) beyond
+        the knee |e| > a/c² and c·|e| below it (C¹ at the knee; 0 where a = 0), whose braking a is the share
         ``brake`` of u_max left by the reference's own rigid-body demand, over J_m + J_l of the model (§4f).
         It is used only beyond (1 − ε)·F1 (``surface``), so the linear part acts only where the knee lies
-        beyond that edge (gains whose c is small next to √a/F1, e.g. `realistic`'s)."""
+        beyond that edge (gains whose c is small next to √a/F1, e.g. `realistic`'s). ``rest``: whether the
+        reference is at rest ``brake_ahead`` s ahead (None without brake_ahead's terms)."""
+        rest = None
         J = mdl.J_m + mdl.J_l
         u_ref = jnp.abs(J * xdd_ref + (mdl.b_m + mdl.b_l) * meas.xd_dot)
         u_lim = jnp.where(jnp.isfinite(meas.u_max), meas.u_max, 0.0)
@@ -92,7 +94,7 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         ae = jnp.abs(e)
         on = (a > 0) & (ae > a / (c * c))
         arg = jnp.where(on, 2.0 * a * ae - (a / c) ** 2, 1.0)  # > (a/c)² where on; 1 elsewhere (finite gradient)
-        return jnp.where(on, jnp.sqrt(arg), jnp.where(a > 0, c * ae, 0.0))
+        return jnp.where(on, jnp.sqrt(arg), jnp.where(a > 0, c * ae, 0.0)), rest
 
     def surface(i, e):
         """(v_i, adaptation drive) such that ż_i = ξ_i·w_i (funnel) or ė_i = −k_i e_i (ANC)."""
@@ -120,10 +122,14 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
         if i == 0:  # the braking curve (§4f; static: rollout() leaves it out where every brake is 0); never the
             # inner floor, which is for surfaces 2-4 only
             if cfg.brake:
-                V = braking(e, c)
+                V, rest = braking(e, c)
                 on = beyond & (V > jnp.abs(v))
                 braking_on.append(on)
                 v = jnp.where(on, -jnp.sign(e) * V, v)
+                if rest is not None:  # brake_ahead, toward a resting reference: while the curve acts, F1 is
+                    # not held wide (the carried β1 is the least that holds e1, no memory), so the curve hands
+                    # back to the nominal funnel law at (1 − ε)·F1 without a step in v1 (§4f, "The hand-over")
+                    betas[0] = jnp.where(on & rest, jnp.maximum(jnp.abs(e) / (1.0 - p.rec_eps) - F, 0.0), b)
         elif cfg.inner_floor:  # inner_floor: the linear law c·|e| (§4f); static: rollout() leaves these terms
             # out where every concrete params.inner_floor is 0
             lin = c * jnp.abs(e)
