@@ -14,12 +14,13 @@ writes files (``is_writer``), and results come back with ``multihost_utils``.
 one per core), each running its share of the batch on its own core: XLA:CPU spreads one
 device's small per-sample kernels over the cores poorly (the ANFC loop at B = 4096 ran
 7.3e6–8.5e6 steps/s on one device with 2 threads, 8.7e6 pinned to one core, 1.3e7–1.8e7 on
-2 devices on the 2-core benchmark machine). ``anfc compare`` and ``anfc sweep`` default to
-auto: the batch engine runs fixed-width shards with one program per device, so their results
-are bitwise the same on any device count (``engine.evaluate``). ``anfc-tune`` and ``anfc
-study`` default to 1: the tuning loss is a mean over the batch that XLA reduces across
-devices, equal to rounding (1e-12), not bitwise, on another device count. With several
-processes the default is one device per process.
+2 devices on the 2-core benchmark machine). Every batch command defaults to auto, with
+results bitwise the same on any device count: ``anfc compare`` and ``anfc sweep`` run
+fixed-width shards with one program per device (``engine.evaluate``), and so do ``anfc-tune``
+and ``anfc study`` for the tuning loss and its gradient (``tuning.shards``: per-run losses of
+fixed-width shards, the batch's aggregate and budget penalty combined in shard order, the
+gradient as the shards' pull-backs with the aggregate's weights). With several processes the
+default is one device per process.
 """
 from __future__ import annotations
 

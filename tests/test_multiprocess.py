@@ -151,8 +151,8 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env,
         out, err = p.communicate(timeout=120)
         n, auto = map(int, out.split())
         assert n == (auto if want is None else want), (value, flags, out, err[-500:])
-    # the defaults: compare and sweep one device per core, anfc-tune and study one, and one per
-    # process of a multi-process run (checked on the parsed options, before any backend starts)
+    # the defaults: one device per core (compare, sweep, anfc-tune), and one per process of a
+    # multi-process run (checked on the parsed options, before any backend starts)
     from anfc_jax import distributed as d
     from anfc_jax.cli.main import build_parser
     from tuning.cli import build_parser as tune
@@ -161,7 +161,7 @@ def test_cpu_devices_split_the_host_and_bad_values_exit_2(tmp_path, capsys, env,
     for cmd in ("compare", "sweep"):
         argv = [cmd, "--out", "x"] + (["--config", "c.toml"] if cmd == "sweep" else [])
         a = build_parser().parse_args(argv)
-        assert [d.cpu_devices(a), d.cpu_devices(a, several=True), d.cpu_devices(t)] == ["auto", 1, 1], cmd
+        assert [d.cpu_devices(a), d.cpu_devices(a, several=True), d.cpu_devices(t)] == ["auto", 1, "auto"], cmd
     # the compare of one_process_runs split by --cpu-devices (a count other than the default) runs
     # on that many devices; the other one, given --cpu-devices 3 and a device count in XLA_FLAGS, on
     # the XLA_FLAGS count

@@ -124,6 +124,18 @@ def test_width_depends_on_the_batch_only():
         shards.layout(12, 12)
 
 
+def test_tuning_commands_default_to_one_device_per_core():
+    """anfc-tune and anfc study split the host into one device per core by default, as compare
+    and sweep do (one device per process of a multi-process run); --cpu-devices 1 is kept."""
+    from anfc_jax import distributed as d
+    from anfc_jax.cli.main import build_parser
+    from tuning.cli import build_parser as tune
+
+    for a in (tune().parse_args(["--out", "x"]), build_parser().parse_args(["study", "--out", "x"])):
+        assert [d.cpu_devices(a), d.cpu_devices(a, several=True)] == ["auto", 1]
+    assert d.cpu_devices(tune().parse_args(["--out", "x", "--cpu-devices", "1"])) == 1
+
+
 @pytest.mark.slow
 def test_two_devices_give_the_bits_of_one(subprocess_env, one_device):
     """Loss, gradient, parts, value, population values and evaluate's per-run figures of two

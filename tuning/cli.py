@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     a("--tighten-steps", type=_int, default=d.tighten_steps)
     a("--no-figures", action="store_true")
     a("--quiet", action="store_true", help="no progress bar")
-    distributed.add_arguments(p)
+    distributed.add_arguments(p, cpu_default="auto")
     return p
 
 

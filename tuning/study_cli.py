@@ -77,7 +77,7 @@ def register(subparsers) -> None:
     a("--dtype", default=d.dtype, choices=("float32", "float64"))
     a("--no-progress", action="store_true", help="no progress bars")
     a("--no-figures", action="store_true", help="tables only")
-    distributed.add_arguments(p)
+    distributed.add_arguments(p, cpu_default="auto")
     p.set_defaults(func=cmd_study)
 
 
