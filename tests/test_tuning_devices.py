@@ -1,13 +1,13 @@
 """The tuning objective in fixed-width shards (tuning/shards.py): the same bits on 1 and 2
 devices and on 2 processes; the shard form's loss and gradient equal the plain one-program
-loss and its jax.grad to 1e-12, and central finite differences. (Every test but the first
-compiles the job's tuning programs: slow; the subprocesses load what this process compiled
-from the session's compilation cache where they can.)
+loss and its jax.grad to 1e-12, and central finite differences. (The tests that compute
+compile the job's tuning programs: slow; the subprocesses run beside this process and load
+what it compiled from the session's compilation cache where they can.)
 
 On PID's job (its programs compile in seconds; the sharding does not depend on the
-controller), over 0.2 s, with a batch of 12 cases: the gradient in two shards of 8, the
-second one half padding (so the padding's zero weights are exercised), the population of 8
-candidates in two shards of 8 cases too, value and evaluate in one shard of 16. The effort budget is set 10 % below the
+controller), over 0.2 s, with a batch of 20 cases: the gradient in two shards of 16, the
+second one mostly padding (so the padding's zero weights are exercised), the population of 8
+candidates in two shards of 16 cases too, value and evaluate in one shard of 24. The effort budget is set 10 % below the
 batch's TV(u), so the budget penalty (a batch term, ΣTV/Σbudget) is active and its weights
 enter the gradient.
 """
@@ -24,7 +24,7 @@ def job(aggregate="mean", budget=True):
     import numpy as np
     from tuning import config
     from tuning.engine import Engine
-    c = config.TuneConfig(preset="default", controller="pid", horizon=0.2, batch=12, init="start", val_n=1,
+    c = config.TuneConfig(preset="default", controller="pid", horizon=0.2, batch=20, init="start", val_n=1,
                           val_horizon=0.2, aggregate=aggregate)
     s = config.validate(c)
     pre = s.preset
@@ -46,7 +46,7 @@ def results():
         s, obj, u, cases = job(agg)
         (L, parts), g = obj.value_and_grad(u, cases)
         V, _ = obj.value(u, cases)
-        U = np.stack([u + 0.01 * k for k in range(-4, 4)])  # 8 rows: two shards of 8 cases
+        U = np.stack([u + 0.01 * k for k in range(-4, 4)])  # 8 rows: two shards of 16 cases
         E, runs = obj.evaluate(u, cases)
         out[agg] = {"loss": float(L), "grad": np.asarray(g).tolist(), "parts": {k: float(v) for k, v in parts.items()},
                     "value": float(V), "population": np.asarray(obj.population_value(U, cases)).tolist(),
@@ -73,8 +73,21 @@ def _ns():
 
 
 @pytest.fixture(scope="module")
-def one_device():
-    """results() in this process (one CPU device: tests/conftest.py)."""
+def launched(subprocess_env):
+    """The runs of results() in subprocesses, started before this process computes its own, so
+    that they overlap: {"two_devices": a process of two devices, "two_processes": two processes
+    of one device each}."""
+    port = str(_port())
+    return {"two_devices": [_run(subprocess_env, devices=2)],
+            "two_processes": [_run(subprocess_env, str(i), port) for i in (0, 1)]}
+
+
+@pytest.fixture(scope="module")
+def one_device(request):
+    """results() in this process (one CPU device: tests/conftest.py); the subprocesses of
+    ``launched`` run meanwhile if a test of this session needs them."""
+    if any("launched" in getattr(item, "fixturenames", ()) for item in request.session.items):
+        request.getfixturevalue("launched")
     return json.loads(json.dumps(_ns()["results"]()))
 
 
@@ -113,13 +126,13 @@ def _port() -> int:
 def test_width_depends_on_the_batch_only():
     from tuning import shards
 
-    sizes = (1, 8, 12, 16, 17, 64, 100, 256, 4096)
-    assert [shards.width(b, "grad") for b in sizes] == [8, 8, 8, 8, 16, 32, 56, 128, 256]
-    assert [shards.width(b) for b in sizes] == [8, 8, 16, 16, 24, 64, 64, 128, 256]
-    assert [shards.width(b, lanes=16) for b in sizes] == [8, 8, 8, 8, 16, 32, 56, 128, 256]
-    lay = shards.layout(12, kind="grad")
-    assert (lay.width, lay.n_shards) == (8, 2)
-    assert lay.real(1).tolist() == [1.0] * 4 + [0.0] * 4
+    sizes = (1, 8, 12, 16, 17, 20, 64, 100, 256, 4096)
+    assert [shards.width(b, "grad") for b in sizes] == [8, 8, 16, 16, 16, 16, 32, 56, 128, 256]
+    assert [shards.width(b) for b in sizes] == [8, 8, 16, 16, 24, 24, 64, 64, 128, 256]
+    assert [shards.width(b, lanes=8) for b in sizes] == [8, 8, 8, 8, 16, 16, 32, 56, 128, 256]
+    lay = shards.layout(20, kind="grad")
+    assert (lay.width, lay.n_shards) == (16, 2)
+    assert lay.real(1).tolist() == [1.0] * 4 + [0.0] * 12
     with pytest.raises(ValueError, match="multiple of 8"):
         shards.layout(12, 12)
 
@@ -137,10 +150,10 @@ def test_tuning_commands_default_to_one_device_per_core():
 
 
 @pytest.mark.slow
-def test_two_devices_give_the_bits_of_one(subprocess_env, one_device):
+def test_two_devices_give_the_bits_of_one(launched, one_device):
     """Loss, gradient, parts, value, population values and evaluate's per-run figures of two
     devices (one shard each) are those of one device (both shards), bit for bit."""
-    two = _result(_run(subprocess_env, devices=2))
+    two = _result(launched["two_devices"][0])
     assert (two["devices"], one_device["devices"]) == (2, 1)
     for agg in ("mean", "cvar", "worst"):
         assert not _differ(two[agg], one_device[agg]), (agg, _differ(two[agg], one_device[agg])[:10])
@@ -149,10 +162,10 @@ def test_two_devices_give_the_bits_of_one(subprocess_env, one_device):
 
 
 @pytest.mark.slow
-def test_two_processes_give_the_bits_of_one(subprocess_env, one_device):
-    port = str(_port())
-    procs = [_run(subprocess_env, str(i), port) for i in (0, 1)]
-    for p in procs:
+def test_two_processes_give_the_bits_of_one(launched, one_device):
+    """The same from two processes of one device each (gloo collectives): every process gets
+    every shard's results and combines them itself."""
+    for p in launched["two_processes"]:
         two = _result(p)
         assert (two["devices"], two["processes"]) == (2, 2)
         for agg in ("mean", "cvar", "worst"):

@@ -28,8 +28,10 @@ MAX_WIDTH = 256  # the widest shard (more shards beyond SPLIT·MAX_WIDTH cases)
 # XLA:CPU's per-sample overhead (≈ 100 small kernels a step) dominates and a narrower shard
 # costs about as much as a wider one. Measured (2-core CPU, ANFC, float64, T = 3000, loaded
 # machine): the forward at 8, 16, 32, 64 lanes 0.32, 0.33, 0.54, 0.58 s; the forward and
-# backward at 8, 16, 32 cases 1.4, 2.2, 3.3 s (best of 5).
-MIN_LANES = {"forward": 64, "grad": 8}
+# backward at 8, 16, 32 cases 1.4, 2.2, 3.3 s (best of 5); anfc-tune's step (B = 16, T = 6000)
+# in two shards of 8 took 3.66 s on one device and 1.95 s on two, the whole batch in one
+# program 1.95 s on one (benchmarks/tune_devices.py): a gradient shard is not cut below 16.
+MIN_LANES = {"forward": 64, "grad": 16}
 
 
 def _up(n: int) -> int:
