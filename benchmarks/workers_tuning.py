@@ -5,9 +5,10 @@ The objective is built the way ``anfc-tune`` builds it (``tuning.config.validate
 first minibatch of its training stream): preset ``default``, controller ``anfc``, its default
 parameter space, the CLI's segment/truncate defaults unless the config overrides them. (The
 CLI's ``--init auto`` may start from a model-based start instead: other values, the same
-program, gain form "derived" on this preset.) Timed are the jitted functions anfc-tune calls:
-``problem._value`` (the forward of the loss) and ``problem._value_and_grad`` (one Adam step),
-with the protocol of ``common.time_calls``.
+program, gain form "derived" on this preset.) Timed are the one-program forms of the loss
+anfc-tune optimises: ``problem._value`` (the forward of the loss) and ``problem._value_and_grad``
+(one Adam step), with the protocol of ``common.time_calls``. (anfc-tune's ``Objective`` runs the
+same loss in fixed-width shards, ``tuning/shards.py``; ``benchmarks/tune_devices.py`` times that.)
 """
 from __future__ import annotations
 
