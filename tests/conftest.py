@@ -44,8 +44,8 @@ LOOP_HORIZON = 3.0  # s: the closed-loop tests' horizon (the default transient, 
 # after test_tuning_objective, whose gradient jobs are the study's (--quick): both are in the
 # SAME_WORKER group below, so the study finds those programs compiled in its worker's memory.
 LONGEST_FIRST = ("test_multiprocess.py", "test_tuning_objective.py", "test_tuning_starts.py", "test_core.py",
-                 "test_tuning_cli.py", "test_identify.py", "test_study.py", "test_limits.py", "test_ref_file.py",
-                 "test_benchmarks.py", "test_sensor.py", "test_bench_peer.py", "test_compare_batch.py",
+                 "test_tuning_cli.py", "test_identify.py", "test_study.py", "test_limits.py", "test_tuning_devices.py",
+                 "test_ref_file.py", "test_benchmarks.py", "test_sensor.py", "test_bench_peer.py", "test_compare_batch.py",
                  "test_compare.py", "test_tuning_engine.py")
 
 
