@@ -202,6 +202,7 @@ def grad_job(n_dev):
 """
 GRAD_SCRIPT = r"""
 import json, sys
+import anfc_jax  # first: it adds the test process's compile flag (ANFC_FAST_COMPILE) to XLA_FLAGS before jax reads them
 import jax
 jax.config.update("jax_enable_x64", True)
 if len(sys.argv) > 2:  # two processes: process id, port
