@@ -129,7 +129,7 @@ def _law(p: DSCParams, ups, Phi, W, beta, chi, meas: Measurement, cfg: SimConfig
                 if rest is not None:  # brake_ahead, toward a resting reference: while the curve acts, F1 is
                     # not held wide (the carried β1 is the least that holds e1, no memory), so the curve hands
                     # back to the nominal funnel law at (1 − ε)·F1 without a step in v1 (§4f, "The hand-over")
-                    betas[0] = jnp.where(on & rest, jnp.maximum(jnp.abs(e) / (1.0 - p.rec_eps) - F, 0.0), b)
+                    betas[0] = jnp.where(on & rest, funnel.widen(jnp.zeros_like(e), e, F, p.rec_eps, decay), b)
         elif cfg.inner_floor:  # inner_floor: the linear law c·|e| (§4f); static: rollout() leaves these terms
             # out where every concrete params.inner_floor is 0
             lin = c * jnp.abs(e)
