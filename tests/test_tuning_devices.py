@@ -201,7 +201,7 @@ def test_shard_gradient_matches_central_differences(one_device):
     """d loss/du of the shard form against central differences of its value, mean and CVaR,
     without the budget (its TV term takes the slope of the rounded |Δu|, by design, so
     there the gradient is not the difference quotient's limit; tuning/loss.py); PID's loss is
-    smooth here: every entry agrees to 1e-6 at a step of 1e-6."""
+    smooth here: every entry agrees to 1e-5 relative at a step of 1e-6."""
     job = _ns()["job"]
     for agg in ("mean", "cvar"):
         s, obj, u, cases = job(agg, budget=False)
