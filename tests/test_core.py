@@ -118,6 +118,72 @@ def test_spow_exact_and_finite_gradient_at_zero():
     assert np.all(np.isfinite(np.asarray(g_rev)))
 
 
+def test_ctd_stable_derivative_keeps_the_values_and_damps_the_step_at_rest():
+    """SimConfig.ctd_grad (derivation §2, "The CTD's derivative"): "stable" gives the same values as
+    "exact", a linearised step that no longer amplifies at δ = 0, and the exact slope away from it."""
+    lam = jnp.array([15.0, 120.0, 1500.0, 800.0])
+    h = 1e-3
+    eg = float(ctd.grad_radius(lam, 0.5, h))
+    assert eg == pytest.approx((1500.0 * h * h) ** 2, rel=1e-12)  # λ3's condition decides for these λ
+    step = {g: (lambda ss, g=g: ctd.ctd_step(ss, 1.0, lam, 0.5, h, 1, g)) for g in ("stable", "exact")}
+    rng = np.random.default_rng(0)
+    for s0 in [jnp.array([1.0 + d, v]) for d, v in rng.normal(0, 1e-3, (4, 2))]:
+        assert np.array_equal(np.asarray(step["stable"](s0)), np.asarray(step["exact"](s0)))  # the same bits
+
+    def rho(g, d):
+        return max(abs(np.linalg.eigvals(np.asarray(jax.jacfwd(step[g])(jnp.array([1.0 + d, 0.0]))))))
+    assert rho("exact", 0.0) > 50.0  # measured 76: a cotangent grows ~76× per sample at rest
+    assert rho("stable", 0.0) < 0.9  # measured 0.78
+    for d, rtol in ((1e-2, 1e-6), (1e-4, 2e-3)):  # |δ| ≫ ε_g: the exact slope, to (ε_g/δ)²
+        J_s, J_e = (np.asarray(jax.jacfwd(step[g])(jnp.array([1.0 + d, 0.0]))) for g in ("stable", "exact"))
+        np.testing.assert_allclose(J_s, J_e, rtol=rtol, atol=1e-12)
+    with pytest.raises(ValueError, match="ctd_grad"):
+        ctd.ctd_step(jnp.array([1.0, 0.0]), 1.0, lam, 0.5, h, 1, "smooth")
+    # the custom derivative is that of the pair smoothed over ε_g (static and traced m), and in m exact
+    d = jnp.array([0.0, 3e-7, -2e-6, 1e-5, -0.3])
+    for m in (0.5, jnp.asarray(0.5), jnp.asarray(0.7)):
+        mv = float(m)
+        got = jax.jacfwd(lambda x: jnp.stack(ctd.spow_pair(x, m, grad_eps=eg)))(d)
+        want = jax.jacfwd(lambda x: jnp.stack(ctd.spow_pair(x, mv, eps=eg)))(d)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10, atol=0)
+    g_m = jax.grad(lambda m: sum(jnp.sum(v) for v in ctd.spow_pair(d, m, grad_eps=eg)))(jnp.asarray(0.7))
+    g_m_exact = jax.grad(lambda m: sum(jnp.sum(v) for v in ctd.spow_pair(d, m)))(jnp.asarray(0.7))
+    assert float(g_m) == pytest.approx(float(g_m_exact), rel=1e-12)
+
+
+@pytest.mark.slow
+def test_gradient_after_a_dwell_is_finite_and_near_finite_differences(default):
+    """A move after 0.3 s at rest: the exact derivative of the CTDs overflows in reverse mode (NaN in
+    every entry, the bug of anfc-tune's default job); the stable one is finite and close to central
+    differences of the values (measured: gains and φ∞ within 3.5e-4 relative, λ within 0.85 %)."""
+    P = default.params("anfc")._replace(ff=0.0)  # every CTD in the law (see the test above)
+    ref = references.point_to_point([(0.3, 0.2, 0.5)])
+
+    def make(mode):
+        cfg = default.sim.replace(horizon=0.6, ctd_grad=mode)
+
+        def loss(th):
+            q = P._replace(k=P.k * jnp.exp(th[:4]), lam=P.lam * jnp.exp(th[4:8])[:, None],
+                           phiinf=P.phiinf * jnp.exp(th[8:12]))
+            r = rollout("anfc", q, default.plant, ref, default.spec, cfg, jit=False)
+            return 1e4 * jnp.mean(r.record.e[:, 0] ** 2) + 1e-3 * jnp.mean(r.record.u ** 2)
+        return jax.jit(jax.value_and_grad(loss))
+
+    th = jnp.zeros(12)
+    v_e, g_e = make("exact")(th)
+    vg = make("stable")
+    v_s, g = vg(th)
+    assert float(v_s) == float(v_e)  # the same values
+    assert not np.any(np.isfinite(np.asarray(g_e)))
+    g = np.asarray(g)
+    eps = 1e-6
+    fd = np.array([(float(vg(th.at[i].add(eps))[0]) - float(vg(th.at[i].add(-eps))[0])) / (2 * eps) for i in range(12)])
+    assert np.all(np.abs(fd) > 1e-3)  # every entry really moves the loss
+    gains = np.r_[0:4, 8:12]
+    np.testing.assert_allclose(g[gains], fd[gains], rtol=1e-3)
+    np.testing.assert_allclose(g[4:8], fd[4:8], rtol=2e-2)
+
+
 # ------------------------------------------------------------------------------- ESN
 
 def test_esn_echo_state_property():
@@ -278,8 +344,10 @@ def test_vmap_equals_loop(default, loop_cfg):
 
 @pytest.mark.slow
 def test_gradients_match_finite_differences(default):
-    # 0.25 s: the C³ ramp-in starts as t⁴, so over 0.15 s the loss barely saw λ3 of the CTDs (|∂| ≈ 4e-6)
-    cfg = default.sim.replace(horizon=0.25)
+    # 0.25 s: the C³ ramp-in starts as t⁴, so over 0.15 s the loss barely saw λ3 of the CTDs (|∂| ≈ 4e-6);
+    # the exact derivative of the values (SimConfig.ctd_grad; the default smooths the CTDs' near δ = 0:
+    # test_ctd_stable_gradient_*)
+    cfg = default.sim.replace(horizon=0.25, ctd_grad="exact")
     # the CTD feed-forward: with default's exact one (issue 19) the first CTD (on x_d) is not in the law and
     # ∂/∂λ of its row is exactly 0; this test differentiates through every CTD
     P = default.params("anfc")._replace(ff=0.0)

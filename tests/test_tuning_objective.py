@@ -262,10 +262,22 @@ def test_evaluate_reports_the_rollout_metrics():
 
 @pytest.mark.slow
 def test_gradient_matches_central_finite_differences():
-    s, eng, obj, u = _job()
+    """The objective's gradient with the CTDs' exact derivative (SimConfig.ctd_grad = "exact") against
+    central differences; anfc-tune's (the stable CTD derivative, derivation §2) near it."""
+    s, eng, obj_tune, u = _job()
     cases = eng.train_batch(0)
+    pre = s.preset
+    obj = problem.make_objective(s.space, obj_tune.static.cfg.replace(ctd_grad="exact"), s.settings.lc,
+                                 pre.params("anfc"), pre.spec)
+    assert obj_tune.static.cfg.ctd_grad == "stable"
     (L, _), g = obj.value_and_grad(u, cases)
     assert np.all(np.isfinite(np.asarray(g))) and np.linalg.norm(np.asarray(g)) > 1e-3
+    (L_tune, _), g_tune = obj_tune.value_and_grad(u, cases)
+    assert float(L_tune) == float(L)  # the same values
+    # the stable derivative departs from the exact one where a CTD sits near δ = 0 (this 0.5 s job is
+    # mostly the ramp-in from rest): measured <= 2.2e-4 relative on the gains and widths
+    kp = [i for i, n in enumerate(s.space.names) if n[:1] == "k" or n.startswith("phiinf")]
+    np.testing.assert_allclose(np.asarray(g_tune)[kp], np.asarray(g)[kp], rtol=5e-4)
     # The CTD's smoothed power |δ|^p·sgn(δ) has a curvature ~ ε^(p-2) near δ = 0, so the loss has
     # fine structure: central differences converge to the AD gradient only for small steps
     # (measured: rel. error 8e-4 at 1e-5, 2e-6 at 1e-6, 1e-6 at 1e-7).
@@ -278,7 +290,8 @@ def test_gradient_matches_central_finite_differences():
     fd = []
     for i in idx:
         d = jnp.zeros_like(u).at[i].set(eps)
-        fd.append((float(obj.value(u + d, cases)[0]) - float(obj.value(u - d, cases)[0])) / (2 * eps))
+        # the values are the same bits in both modes: the tuner's compiled forward serves
+        fd.append((float(obj_tune.value(u + d, cases)[0]) - float(obj_tune.value(u - d, cases)[0])) / (2 * eps))
     # a parameter the loss does not depend on has g = 0 exactly, and its difference quotient is the
     # rounding of the two loss values over 2·eps (measured <= 2.8e-9: 10 ulp of L = 0.28): the
     # absolute bound is that noise floor, 16 ulp of max(L, 1) over 2·eps (1.8e-8); every other

@@ -73,6 +73,8 @@ RULES: dict = {
         "brake": flag(stored=False, doc="derived from the DSC controller's brake by rollout (static structure)"),
         "aw": flag(stored=False, doc="derived from the DSC controllers' aw by rollout (static structure)"),
         "demand": flag(stored=False, doc="set by `anfc compare --demand` (over-limit metrics; static structure)"),
+        "ctd_grad": choice(("stable", "exact"), stored=False,
+                           doc="the CTDs' derivative: 'stable' (smoothed near δ = 0) or 'exact' (tests, checks)"),
     },
     PlantParams: {
         **{f: number("> 0", u) for f, u in (("J_m", "kg·m²"), ("J_l", "kg·m²"), ("k", "N·m/rad"),

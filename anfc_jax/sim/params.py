@@ -182,6 +182,9 @@ class SimConfig:
     # rollout() drops it where every concrete params.brake is 0, the tuner where its preset's is)
     aw: bool = True  # the DSC laws have the saturation compensation (§4b: the χ system and the adaptation drives
     # at ē = e − χ; without it χ stays 0, ē = e; rollout() drops it where every concrete params.aw is 0)
+    ctd_grad: str = "stable"  # the CTDs' derivative in δ (reverse and forward mode; values are the same bits):
+    # "stable" smooths it over ctd.grad_radius near δ = 0, where the exact slope of |δ|^m makes a CTD at rest
+    # multiply a cotangent by ~1e2 per sample (docs/derivation.md §2); "exact": the derivative of the values
     demand: bool = False  # the loop evaluates the rigid-body torque demand of the reference at every sample
     # and adds the over-limit metrics (metrics.demand_*; `anfc compare --demand`)
 

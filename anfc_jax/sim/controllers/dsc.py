@@ -220,7 +220,7 @@ def _dsc_step(funnel_on: bool):
         Phi = s.X
         law = _law(p, s.ctd[:, 1], Phi, s.W, s.beta, s.chi, meas, cfg, funnel_on)
         m = p.m if cfg.ctd_m is None else cfg.ctd_m  # static where known (rollout narrows it)
-        new_ctd = ctd.ctd_step(s.ctd, law.alphas, p.lam, m, cfg.h, cfg.ctd_substeps)
+        new_ctd = ctd.ctd_step(s.ctd, law.alphas, p.lam, m, cfg.h, cfg.ctd_substeps, cfg.ctd_grad)
         new_X = esn.esn_step(s.X, meas.x, cfg.h, p.esn)
         dW = jnp.stack([p.gamma[0] * (law.g2 * Phi - p.sigma[0] * s.W[0]),
                         p.gamma[1] * (law.g4 * Phi - p.sigma[1] * s.W[1])])
