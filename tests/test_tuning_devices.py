@@ -1,8 +1,9 @@
 """The tuning objective in fixed-width shards (tuning/shards.py): the same bits on 1 and 2
 devices and on 2 processes; the shard form's loss and gradient equal the plain one-program
 loss and its jax.grad to 1e-12, and central finite differences. (The tests that compute
-compile the job's tuning programs: slow; the subprocesses run beside this process and load
-what it compiled from the session's compilation cache where they can.)
+compile the job's tuning programs: slow; the subprocesses start once this process has
+compiled them, load them from the session's compilation cache, and run beside this process's
+remaining tests, which come first in the file.)
 
 On PID's job (its programs compile in seconds; the sharding does not depend on the
 controller), over 0.2 s, with a batch of 20 cases: the gradient in two shards of 16, the
@@ -73,22 +74,42 @@ def _ns():
 
 
 @pytest.fixture(scope="module")
-def launched(subprocess_env):
-    """The runs of results() in subprocesses, started before this process computes its own, so
-    that they overlap: {"two_devices": a process of two devices, "two_processes": two processes
-    of one device each}."""
-    port = str(_port())
-    return {"two_devices": [_run(subprocess_env, devices=2)],
-            "two_processes": [_run(subprocess_env, str(i), port) for i in (0, 1)]}
+def _computed(request, subprocess_env):
+    """(results() in this process, the subprocesses or None). This process (one CPU device:
+    tests/conftest.py) computes first and writes every program it compiles to the session's
+    compilation cache (jax's default writes only those of >= 1 s); then, if a test of this session
+    needs them, the subprocesses are started: they load those programs instead of compiling them
+    again four processes at once on a 2-core machine (measured: one process with a cold cache
+    19 s of CPU, with the programs cached 7.5 s), and run beside the in-process tests that follow:
+    {"two_devices": a process of two devices, "two_processes": two processes of one device each}."""
+    import jax
+
+    key = "jax_persistent_cache_min_compile_time_secs"
+    before = getattr(jax.config, key)
+    jax.config.update(key, 0.0)
+    try:
+        out = json.loads(json.dumps(_ns()["results"]()))
+    finally:
+        jax.config.update(key, before)
+    procs = None
+    if any("launched" in getattr(item, "fixturenames", ()) for item in request.session.items):
+        port = str(_port())
+        procs = {"two_devices": [_run(subprocess_env, devices=2)],
+                 "two_processes": [_run(subprocess_env, str(i), port) for i in (0, 1)]}
+    return out, procs
 
 
 @pytest.fixture(scope="module")
-def one_device(request):
-    """results() in this process (one CPU device: tests/conftest.py); the subprocesses of
-    ``launched`` run meanwhile if a test of this session needs them."""
-    if any("launched" in getattr(item, "fixturenames", ()) for item in request.session.items):
-        request.getfixturevalue("launched")
-    return json.loads(json.dumps(_ns()["results"]()))
+def one_device(_computed):
+    """results() in this process (one CPU device)."""
+    return _computed[0]
+
+
+@pytest.fixture(scope="module")
+def launched(_computed):
+    """The runs of results() in subprocesses, started after this process's own (``_computed``)."""
+    assert _computed[1] is not None
+    return _computed[1]
 
 
 def _run(env, *argv, devices=1):
@@ -150,29 +171,6 @@ def test_tuning_commands_default_to_one_device_per_core():
 
 
 @pytest.mark.slow
-def test_two_devices_give_the_bits_of_one(launched, one_device):
-    """Loss, gradient, parts, value, population values and evaluate's per-run figures of two
-    devices (one shard each) are those of one device (both shards), bit for bit."""
-    two = _result(launched["two_devices"][0])
-    assert (two["devices"], one_device["devices"]) == (2, 1)
-    for agg in ("mean", "cvar", "worst"):
-        assert not _differ(two[agg], one_device[agg]), (agg, _differ(two[agg], one_device[agg])[:10])
-    assert one_device["mean"]["parts"]["budget"] > 0  # the budget penalty is active
-    assert np.max(np.abs(one_device["mean"]["grad"])) > 1e-6
-
-
-@pytest.mark.slow
-def test_two_processes_give_the_bits_of_one(launched, one_device):
-    """The same from two processes of one device each (gloo collectives): every process gets
-    every shard's results and combines them itself."""
-    for p in launched["two_processes"]:
-        two = _result(p)
-        assert (two["devices"], two["processes"]) == (2, 2)
-        for agg in ("mean", "cvar", "worst"):
-            assert not _differ(two[agg], one_device[agg]), (agg, _differ(two[agg], one_device[agg])[:10])
-
-
-@pytest.mark.slow
 def test_shard_gradient_equals_the_plain_gradient(one_device):
     """The shard form (per-run forward, the aggregate's weights, the shards' pull-backs) against
     jax.grad of the plain loss (``problem._value_and_grad``: the whole batch in one program):
@@ -215,3 +213,26 @@ def test_shard_gradient_matches_central_differences(one_device):
             d[i] = eps
             fd.append((float(obj.value(u + d, cases)[0]) - float(obj.value(u - d, cases)[0])) / (2 * eps))
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8 * np.max(np.abs(g)), err_msg=agg)
+
+
+@pytest.mark.slow
+def test_two_devices_give_the_bits_of_one(launched, one_device):
+    """Loss, gradient, parts, value, population values and evaluate's per-run figures of two
+    devices (one shard each) are those of one device (both shards), bit for bit."""
+    two = _result(launched["two_devices"][0])
+    assert (two["devices"], one_device["devices"]) == (2, 1)
+    for agg in ("mean", "cvar", "worst"):
+        assert not _differ(two[agg], one_device[agg]), (agg, _differ(two[agg], one_device[agg])[:10])
+    assert one_device["mean"]["parts"]["budget"] > 0  # the budget penalty is active
+    assert np.max(np.abs(one_device["mean"]["grad"])) > 1e-6
+
+
+@pytest.mark.slow
+def test_two_processes_give_the_bits_of_one(launched, one_device):
+    """The same from two processes of one device each (gloo collectives): every process gets
+    every shard's results and combines them itself."""
+    for p in launched["two_processes"]:
+        two = _result(p)
+        assert (two["devices"], two["processes"]) == (2, 2)
+        for agg in ("mean", "cvar", "worst"):
+            assert not _differ(two[agg], one_device[agg]), (agg, _differ(two[agg], one_device[agg])[:10])
