@@ -1,4 +1,6 @@
 """Core simulator: plant vs scipy, components, closed loop on the presets, jit/vmap/grad."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -152,32 +154,19 @@ def test_ctd_stable_derivative_keeps_the_values_and_damps_the_step_at_rest():
 
 
 @pytest.mark.slow
-def test_gradient_after_a_dwell_is_finite_and_near_finite_differences(default):
+def test_gradient_after_a_dwell_is_finite_and_near_finite_differences():
     """A move after 0.3 s at rest: the exact derivative of the CTDs overflows in reverse mode (NaN in
     every entry, the bug of anfc-tune's default job); the stable one is finite and close to central
     differences of the values (measured: gains and φ∞ within 3.5e-4 relative, λ within 0.85 %)."""
-    P = default.params("anfc")._replace(ff=0.0)  # every CTD in the law (see the test above)
     ref = references.point_to_point([(0.3, 0.2, 0.5)])
-
-    def make(mode):
-        cfg = default.sim.replace(horizon=0.6, ctd_grad=mode)
-
-        def loss(th):
-            q = P._replace(k=P.k * jnp.exp(th[:4]), lam=P.lam * jnp.exp(th[4:8])[:, None],
-                           phiinf=P.phiinf * jnp.exp(th[8:12]))
-            r = rollout("anfc", q, default.plant, ref, default.spec, cfg, jit=False)
-            return 1e4 * jnp.mean(r.record.e[:, 0] ** 2) + 1e-3 * jnp.mean(r.record.u ** 2)
-        return jax.jit(jax.value_and_grad(loss))
-
     th = jnp.zeros(12)
-    v_e, g_e = make("exact")(th)
-    vg = make("stable")
-    v_s, g = vg(th)
+    v_e, g_e = _grad_program("exact")(th, ref)
+    vg = _grad_program("stable")
+    v_s, g = vg(th, ref)
     assert float(v_s) == float(v_e)  # the same values
     assert not np.any(np.isfinite(np.asarray(g_e)))
     g = np.asarray(g)
-    eps = 1e-6
-    fd = np.array([(float(vg(th.at[i].add(eps))[0]) - float(vg(th.at[i].add(-eps))[0])) / (2 * eps) for i in range(12)])
+    fd = _central(vg, ref)
     assert np.all(np.abs(fd) > 1e-3)  # every entry really moves the loss
     gains = np.r_[0:4, 8:12]
     np.testing.assert_allclose(g[gains], fd[gains], rtol=1e-3)
@@ -342,36 +331,46 @@ def test_vmap_equals_loop(default, loop_cfg):
     assert np.ptp(np.asarray(batched.metrics["max_abs_e1"])) > 0  # the sets really differ
 
 
-@pytest.mark.slow
-def test_gradients_match_finite_differences(default):
-    # 0.25 s: the C³ ramp-in starts as t⁴, so over 0.15 s the loss barely saw λ3 of the CTDs (|∂| ≈ 4e-6);
-    # the exact derivative of the values (SimConfig.ctd_grad; the default smooths the CTDs' near δ = 0:
-    # test_ctd_stable_gradient_*)
-    cfg = default.sim.replace(horizon=0.25, ctd_grad="exact")
-    # the CTD feed-forward: with default's exact one (issue 19) the first CTD (on x_d) is not in the law and
-    # ∂/∂λ of its row is exactly 0; this test differentiates through every CTD
-    P = default.params("anfc")._replace(ff=0.0)
-    ref = references.paper_case("case1", default.ramp)
+GRAD_HORIZON = 0.6  # s: the gradient tests' runs (a move after 0.3 s at rest fits; one program per ctd_grad)
 
-    def loss(th):
+
+@functools.lru_cache(maxsize=None)
+def _grad_program(mode: str):
+    """jit(value_and_grad) of the gradient tests' loss of (θ, reference): log-scales of k, λ and φ∞ of
+    `default`'s ANFC with the CTD feed-forward (ff = 0: the first CTD, on x_d, is in the law; with the
+    exact one ∂/∂λ of its row is exactly 0), over GRAD_HORIZON with ``ctd_grad = mode``. The reference
+    is an argument, so the tests on a sine and on a move share the program."""
+    default = presets.get("default")
+    cfg = default.sim.replace(horizon=GRAD_HORIZON, ctd_grad=mode)
+    P = default.params("anfc")._replace(ff=0.0)
+
+    def loss(th, ref):
         q = P._replace(k=P.k * jnp.exp(th[:4]), lam=P.lam * jnp.exp(th[4:8])[:, None],
                        phiinf=P.phiinf * jnp.exp(th[8:12]))
         r = rollout("anfc", q, default.plant, ref, default.spec, cfg, jit=False)
         return 1e4 * jnp.mean(r.record.e[:, 0] ** 2) + 1e-3 * jnp.mean(r.record.u ** 2)
+    return jax.jit(jax.value_and_grad(loss))
 
+
+def _central(vg, ref, eps=1e-6):
     th = jnp.zeros(12)
-    # one compiled program: the loss values of the finite differences are the primal outputs of the
-    # gradient's program (the same forward arithmetic), so no separate forward loop is compiled
-    vg = jax.jit(jax.value_and_grad(loss))
-    g = np.asarray(vg(th)[1])
-    lf = lambda t: vg(t)[0]  # noqa: E731
-    eps = 1e-6
-    fd = np.array([(lf(th.at[i].add(eps)) - lf(th.at[i].add(-eps))) / (2 * eps) for i in range(12)])
+    return np.array([(float(vg(th.at[i].add(eps), ref)[0]) - float(vg(th.at[i].add(-eps), ref)[0])) / (2 * eps)
+                     for i in range(12)])
+
+
+@pytest.mark.slow
+def test_gradients_match_finite_differences(default):
+    # the exact derivative of the values (SimConfig.ctd_grad; the default smooths the CTDs' near δ = 0:
+    # test_gradient_after_a_dwell_*); 0.6 s of case 1 (the C³ ramp-in starts as t⁴: over 0.15 s the loss
+    # barely saw λ3 of the CTDs, |∂| ≈ 4e-6). One compiled program: the loss values of the finite
+    # differences are the primal outputs of the gradient's program (the same forward arithmetic)
+    vg = _grad_program("exact")
+    ref = references.paper_case("case1", default.ramp)
+    g = np.asarray(vg(jnp.zeros(12), ref)[1])
+    fd = _central(vg, ref)
     assert np.all(np.abs(g) > 1e-5)  # every gain, λ and φ∞ really moves the loss
     np.testing.assert_allclose(g, fd, rtol=1e-4)
 
-
-# ------------------------------------------------------------------------------- bad input
 
 def _bad(d, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
