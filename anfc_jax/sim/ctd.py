@@ -63,7 +63,7 @@ def _pair_static_m(d, eg, m, eps):
 def _pair_static_m_jvp(m, eps, primals, tangents):
     d, eg = primals
     out = _pair(d, m, eps)
-    s_half, s_m = _slopes(d, m, jax.lax.stop_gradient(eg))
+    s_half, s_m = _slopes(d, m, eg)  # eg's tangent is not used (grad_radius stops it)
     return out, (s_half * tangents[0], s_m * tangents[0])
 
 
@@ -77,7 +77,7 @@ def _pair_traced_m_jvp(eps, primals, tangents):
     d, m, eg = primals
     dd, dm = tangents[0], tangents[1]
     (ph, pm) = out = _pair(d, m, eps)
-    s_half, s_m = _slopes(d, m, jax.lax.stop_gradient(eg))
+    s_half, s_m = _slopes(d, m, eg)
     logq = jnp.log(d * d + eps * eps)  # the value's own q: d/dm of d·q^((m−1)/4) is d·q^((m−1)/4)·log(q)/4
     return out, (s_half * dd + 0.25 * logq * ph * dm, s_m * dd + 0.5 * logq * pm * dm)
 
@@ -113,9 +113,12 @@ def grad_radius(lam, m, h):
     sample, and reverse mode overflowed to inf·0 = NaN: the gradient of anfc-tune's default 6 s job had
     NaN in k1, k2, φ∞2, φ∞3, that of a p2p run after 0.3 s at rest NaN in every entry. The values never
     use it; ``SimConfig.ctd_grad = "exact"`` turns it off (the derivative of the values, for checks)."""
-    l1, l3 = lam[..., 0], lam[..., 2]
-    inv = 1.0 / (1.0 - m)
-    g = jnp.maximum(jnp.power(l1 * h, 2.0 * inv), jnp.power(l3 * (h * h), inv))
+    l1, l3 = lam[..., 0] * h, lam[..., 2] * (h * h)
+    if isinstance(m, float) and m == SQRT_CHAIN_M:  # (λ1·h)⁴ and (λ3·h²)²: products, no pow in the step
+        g = jnp.maximum(jnp.square(jnp.square(l1)), jnp.square(l3))
+    else:
+        inv = 1.0 / (1.0 - m)
+        g = jnp.maximum(jnp.power(l1, 2.0 * inv), jnp.power(l3, inv))
     return jax.lax.stop_gradient(jnp.maximum(g, SPOW_EPS))
 
 
