@@ -76,19 +76,19 @@ def _width(st: Static, p, phiinf_start, dtype):
 
 def objective_loss(st: Static, u, base, cases, spec, phiinf_start):
     """(loss, parts) of u over a batch of cases; parts are batch means (for display)."""
-    per_run, parts, lost, acc, p = _runs(st, u, base, cases, spec, phiinf_start)
-    dtype = jnp.result_type(u)
-    width = _width(st, p, phiinf_start, dtype)
-    budget = loss_mod.budget_penalty(acc.tv, cases.tv_budget, st.lc)
+    per_run, parts, lost, acc, _ = _runs(st, u, base, cases, spec, phiinf_start)
+    L, width, budget = _batch_terms(st, u, base, phiinf_start, per_run, acc.tv, cases.tv_budget)
     out = {k: jnp.mean(v) for k, v in parts.items()}
     out["width"] = width
     out["budget"] = budget
-    out["diverged_runs"] = jnp.sum(lost > 0).astype(dtype)
-    return loss_mod.aggregate(per_run, st.lc) + width + budget, out
+    out["diverged_runs"] = jnp.sum(lost > 0).astype(jnp.result_type(u))
+    return L, out
 
 
 def _run_figures(st: Static, per_run, lost, acc, cases) -> dict:
-    """The per-run figures of ``evaluate`` (see there)."""
+    """The per-run figures of ``Objective.evaluate``: ``loss`` (the ordered run loss), ``diverged`` (0/1),
+    ``viol`` (4,) share of samples outside each funnel, ``saturated_share`` (applied torque at the limit),
+    ``tv_u`` (N·m, smoothed total variation), ``tv_ref``, ``max_abs_e1_after`` (rad; over live samples)."""
     n_live = jnp.maximum(acc.n_live, 1.0)
     return {"loss": per_run, "diverged": (lost > 0).astype(per_run.dtype),
             "viol": acc.viol / jnp.maximum(acc.n, 1.0)[:, None], "saturated_share": acc.n_sat / n_live,
@@ -97,31 +97,11 @@ def _run_figures(st: Static, per_run, lost, acc, cases) -> dict:
             else jnp.full_like(per_run, jnp.nan)}  # no sample after the transient
 
 
-def evaluate(st: Static, u, base, cases, spec, phiinf_start):
-    """(loss, per-run figures): what validation records and the constraints read.
-
-    Per run: ``loss`` (the ordered run loss), ``diverged`` (0/1), ``viol`` (4,) share of
-    samples outside each funnel, ``saturated_share`` (applied torque at the limit), ``tv_u``
-    (N·m, smoothed total variation), ``tv_ref``, ``max_abs_e1_after`` (rad; over live samples).
-    """
-    per_run, parts, lost, acc, p = _runs(st, u, base, cases, spec, phiinf_start)
-    width = _width(st, p, phiinf_start, jnp.result_type(u)) + loss_mod.budget_penalty(acc.tv, cases.tv_budget, st.lc)
-    return loss_mod.aggregate(per_run, st.lc) + width, _run_figures(st, per_run, lost, acc, cases)
-
-
 # The plain forms: the whole batch in one program (an SPMD program over the devices when the
 # batch is laid out by ``shard_batch``). The reference for the shard form below (tests) and
 # what benchmarks/workers_tuning.py times; ``Objective`` runs the shard form.
 _value_and_grad = jax.jit(jax.value_and_grad(objective_loss, argnums=1, has_aux=True), static_argnums=0)
 _value = jax.jit(objective_loss, static_argnums=0)
-_evaluate = jax.jit(evaluate, static_argnums=0)
-
-
-def _population(st: Static, U, *args):
-    return jax.vmap(lambda u: objective_loss(st, u, *args)[0])(U)
-
-
-_population_value = jax.jit(_population, static_argnums=0)
 
 
 # ------------------------------------------------------------------ the shard form
