@@ -163,3 +163,46 @@ def test_reentry_bound_is_the_rigid_body_first_entry_of_solve_ivp():
     # a reference that runs toward the load meets it sooner; one that never comes within reach: inf
     assert rb.first_entry(t, -5.0, 0.0, -3.0 * t, F + 0 * t, V, tau) < rb.first_entry(t, -5.0, 0.0, 0 * t, F + 0 * t, V, tau)
     assert rb.first_entry(t, -5.0, 0.0, 40.0 * t, F + 0 * t, V, tau) == np.inf
+
+
+def test_reentry_settle_bound_is_the_one_switch_arc_of_solve_ivp():
+    """benchmarks/reentry_bound.first_settle against an independent shooting: accelerate at +U_a for s,
+    then brake at −U_b until θ̇ = v_f = √(4·a_rel·F) (solve_ivp with events), s found by brentq so that
+    the arc ends at θ = −F: the earliest time the body can be inside F of a resting reference slowly
+    enough to stay. It costs time against the first touch, nothing as a_rel → ∞, and a bound that
+    ignores braking would pass this test only at a_rel = ∞."""
+    from scipy.integrate import solve_ivp
+    from scipy.optimize import brentq
+
+    import reentry_bound as rb
+
+    J, b, Ua, Ub, F, a_rel = 0.21, 1.0, 30.0, 31.0, 0.02, 200.0
+    vf = np.sqrt(4.0 * a_rel * F)
+    t = np.arange(0.0, 3.0, 1e-4)
+    z = np.zeros_like(t)
+    for theta0, v0 in ((-5.0, 0.0), (-5.0, -10.0), (-12.0, 25.0), (5.0, 10.0)):
+        sgn = np.sign(-theta0)
+
+        def arc(sw):
+            a = solve_ivp(lambda _t, y: [y[1], (Ua - b * y[1]) / J], (0.0, sw), [sgn * theta0, sgn * v0],
+                          rtol=1e-11, atol=1e-12) if sw > 0 else None
+            y0 = a.y[:, -1] if a is not None else [sgn * theta0, sgn * v0]
+            if y0[1] <= vf:  # slow enough without braking
+                return sw, float(y0[0])
+            ev = lambda _t, y: y[1] - vf
+            ev.terminal, ev.direction = True, -1
+            br = solve_ivp(lambda _t, y: [y[1], (-Ub - b * y[1]) / J], (0.0, 5.0), y0, events=ev, rtol=1e-11,
+                           atol=1e-12)
+            return sw + float(br.t_events[0][0]), float(br.y_events[0][0][0])
+
+        sw = brentq(lambda x: arc(x)[1] + F, 0.0, 2.0, xtol=1e-12)
+        want = arc(sw)[0]
+        got = rb.first_settle(t, theta0, v0, z, F + z, Ua, Ub, J, b, a_rel)
+        assert abs(got - want) <= 2e-4, (theta0, v0, got, want)  # the first grid time at or after it
+        touch = rb.first_entry(t, theta0, v0, z, F + z, Ua / b, J / b)
+        assert got > touch + 0.01  # stopping within the funnel costs time
+        assert rb.first_settle(t, theta0, v0, z, F + z, Ua, Ub, J, b, np.inf) == touch
+    # a reference that runs toward the load is met sooner; one that never comes within reach: inf
+    assert rb.first_settle(t, -5.0, 0.0, -3.0 * t, F + z, Ua, Ub, J, b, a_rel) < rb.first_settle(
+        t, -5.0, 0.0, z, F + z, Ua, Ub, J, b, a_rel)
+    assert rb.first_settle(t, -5.0, 0.0, 40.0 * t, F + z, Ua, Ub, J, b, a_rel) == np.inf
