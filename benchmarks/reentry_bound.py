@@ -34,6 +34,7 @@ import csv
 import json
 import os
 import sys
+import tempfile
 
 import numpy as np
 
@@ -109,17 +110,23 @@ def bounds(out_dir: str, controllers=("anfc", "anc", "pid"), log=print) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from anfc_jax.config import presets
     from anfc_jax.experiments import batch, compare
 
     with open(os.path.join(out_dir, "config.json")) as fh:
         c = json.load(fh)["config"]
     if not c.get("demand"):
         raise SystemExit(f"{out_dir}: not an `anfc compare --demand` run (its config has no demand)")
+    # the run's presets as it recorded them (complete; a preset file's name is its base's, not the file)
     names = tuple(c["presets"][k]["name"] for k in ("anfc", "anc", "pid"))
-    cfg = compare.CompareConfig(n=c["n"], presets=names, families=tuple(c["families"]), plants=tuple(c["plants"]),
-                                variation_pct=c["variation_pct"], seed=c["seed"], horizon=c["horizon"], ramp=c["ramp"],
-                                demand=tuple(c["demand"]))
-    r = compare.resolve(cfg)
+    with tempfile.TemporaryDirectory(prefix="reentry_bound_") as tmp:
+        paths = tuple(os.path.join(tmp, f"{k}.toml") for k in ("anfc", "anc", "pid"))
+        for k, path in zip(("anfc", "anc", "pid"), paths):
+            presets.save(presets.from_dict(c["presets"][k]), path)
+        cfg = compare.CompareConfig(n=c["n"], presets=paths, families=tuple(c["families"]), plants=tuple(c["plants"]),
+                                    variation_pct=c["variation_pct"], seed=c["seed"], horizon=c["horizon"],
+                                    ramp=c["ramp"], demand=tuple(c["demand"]))
+        r = compare.resolve(cfg)
     with open(os.path.join(out_dir, "runs.csv")) as fh:
         rows = list(csv.DictReader(fh))
     out = {}
