@@ -571,6 +571,32 @@ def test_demand_scaling_reaches_the_asked_demand(default):
         compare.case_inputs(compare.resolve(compare.CompareConfig(n=2, demand=(0.01,), horizon=2.0)), np.arange(2))
 
 
+def test_demand_counts_the_disturbance_torques(default):
+    """A sample needs more than u_max when the reference's rigid-body torque *less the draw's disturbance
+    torques* (they add to J·θ̈ in the plant) exceeds it: a slow sine well within the limit, with a load
+    step of −(u_max + 5) N·m at 0.1 s, is over the limit from the step on and not before (and, with the
+    reference's own demand, never); a draw without disturbances gives the same bits with and without t."""
+    from anfc_jax.sim import metrics
+
+    pl = default.plant
+    ref = references.sine(0.01, 2.0, ramp=0.0)
+    t = jnp.arange(0.0, 0.2, 1e-3)
+    _, v, a = jax.vmap(lambda s: references.value_and_derivatives(ref, s))(t)
+    own = metrics.demand_of(v, a, pl)
+    assert float(jnp.max(own)) < 0.1 * pl.u_max
+    np.testing.assert_array_equal(np.asarray(metrics.demand_of(v, a, pl, t)), np.asarray(own))
+    step = pl._replace(dl_step=-(pl.u_max + 5.0), dl_t_step=0.1)
+    with_d = np.asarray(metrics.demand_of(v, a, step, t))
+    np.testing.assert_allclose(with_d[t >= 0.1], np.abs(np.asarray((pl.J_m + pl.J_l) * a + (pl.b_m + pl.b_l) * v)
+                                                          + pl.u_max + 5.0)[t >= 0.1] + pl.Fc_m + pl.Fc_l, rtol=1e-12)
+    assert np.array_equal(with_d > pl.u_max, np.asarray(t >= 0.1))
+    # and the loop's metrics use it: PID over 0.2 s, the over-limit samples are those after the step
+    cfg = default.sim.replace(horizon=0.2, demand=True, div_error=np.inf)
+    m = rollout("pid", default.params("pid"), step, ref, default.spec, cfg).metrics
+    assert float(m["t_over_first"]) == pytest.approx(0.1, abs=1.5e-3) and float(m["t_over_last"]) == pytest.approx(0.199)
+    assert float(m["demand_share"]) == pytest.approx(0.5, abs=0.01)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("which", ["p2p", "sine"])
 def test_demand_metrics_match_the_trajectory(default, which):

@@ -221,7 +221,7 @@ def _scan_rollout(controller, cfg: SimConfig, params, plant: PlantParams, ref,
         acc = metrics.acc_update(acc, o.t, o.t >= cfg.transient, o.e, viol, depth, o.u, o.div_new, cfg.h,
                                   plant.u_max)
         if cfg.demand:
-            over = metrics.demand_of(o.xd_dot, o.xd_ddot, plant) > plant.u_max
+            over = metrics.demand_of(o.xd_dot, o.xd_ddot, plant, o.t) > plant.u_max  # the disturbances included
             dem = metrics.demand_update(dem, o.t, o.e[0], viol[0], over, o.div_new)
         rec = Record(o.t, o.x, o.xd, o.xd_dot, o.u, o.u_cmd, o.e, F, viol, o.wnorm, o.div,
                      o.x_meas) if cfg.record else None
