@@ -43,7 +43,12 @@ def two_process_run(env, tmp_path_factory):
     run, "rows": the final runs.csv (None if absent)}. Chunk 0 comes from the killed processes
     (a fresh folder: the uninterrupted run's start), chunks 1-2 and the merge from the resumed
     ones, so the rows compared with one process below are those of every step of a two-process
-    run, and one pair of process launches serves both tests."""
+    run, and one pair of process launches serves both tests.
+
+    Process 1 compiles its programs in both of its runs (jax 0.10.2): jax writes the persistent cache
+    from process 0 only (compiler._cache_write), and on CPU the cache key holds the device assignment
+    (process 1's device has id 2048), so no other process's entry matches it (measured: this compare
+    in one process 14.1 s of CPU with a cold cache, 6.3 s with its programs cached)."""
     import signal
     import time
 

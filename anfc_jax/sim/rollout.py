@@ -141,7 +141,14 @@ def closed_loop(controller, cfg: SimConfig, params, plant: PlantParams, ref, x0,
     t0 = jnp.zeros((), dtype)
     ref_c = references.split(ref)
     order = reference_order(ctrl, cfg)  # ẍ_d only where the law's feed-forward or the demand metrics use it
-    # ANFC's braking budget (§4f, brake_ahead): ẋ_d and ẍ_d also at t + brake_ahead, carried with x_d(t)
+    # ANFC's braking budget (§4f, brake_ahead): ẋ_d and ẍ_d also at t + brake_ahead, carried with x_d(t).
+    # Tried and not kept (2-core CPU, jax 0.10.2, default preset, 3 s, compile medians of 2-3): one call on
+    # a stacked (t, t + brake_ahead) gives a single run's bits but a larger program (XLA copies the shape-(2,)
+    # evaluation into each carried output's fusion: 19 sines for 10, 54 for 30 in a vmapped batch of 8) that
+    # compiles no faster (1.45 vs 1.41 s; batch 2.5 vs 2.2 s); sin/cos stored once (x/one, plant.store's
+    # trick) cut the sines to 4 but added fusions (batch 2.6 vs 2.4 s). With the suite's emitters
+    # (ANFC_FAST_COMPILE) the preview costs no measurable compile time (1.41 s on, 1.45 s off), with the
+    # default emitters ≈ 0.4 s (3.39 vs 3.00 s).
     ahead_on = bool(cfg.brake_ahead) and ctrl.own_funnel
 
     def ref_at(t):
