@@ -229,16 +229,17 @@ def one_device_gradient():
 
 @pytest.mark.slow
 def test_data_parallel_tuning_gradient_equals_one_device(env, one_device_gradient):
-    """anfc-tune's batch sharded over two devices: loss and gradient equal one device to 1e-12."""
+    """anfc-tune's batch sharded over two devices: loss and gradient equal one device bitwise (the shards
+    have a width set by the batch alone, tuning/shards.py)."""
     res = {1: one_device_gradient}
     e = dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     r = subprocess.run([sys.executable, "-c", GRAD_SCRIPT, "2"], env=e, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     res[2] = json.loads(r.stdout.strip().splitlines()[-1])
     assert res[2]["sharded"] == 2 and res[1]["sharded"] == 1
-    assert abs(res[2]["loss"] - res[1]["loss"]) <= 1e-12 * abs(res[1]["loss"])
+    assert res[2]["loss"] == res[1]["loss"]  # JSON keeps a float64 exactly (repr)
     g1, g2 = (np.asarray(res[n]["grad"]) for n in (1, 2))
-    assert np.max(np.abs(g2 - g1)) <= 1e-12 * np.max(np.abs(g1))
+    np.testing.assert_array_equal(g2, g1)
     assert np.max(np.abs(g1)) > 1e-6
 
 
@@ -254,8 +255,8 @@ def test_two_process_tuning_step_equals_one_process(env, one_device_gradient):
     for out, _ in outs:
         two = json.loads(out.strip().splitlines()[-1])
         assert two["sharded"] == 2
-        assert abs(two["loss"] - one["loss"]) <= 1e-12 * abs(one["loss"])
-        assert np.max(np.abs(np.asarray(two["grad"]) - np.asarray(one["grad"]))) <= 1e-12 * np.max(np.abs(one["grad"]))
+        assert two["loss"] == one["loss"]
+        np.testing.assert_array_equal(np.asarray(two["grad"]), np.asarray(one["grad"]))
 
 
 @pytest.mark.slow
