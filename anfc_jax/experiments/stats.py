@@ -183,7 +183,7 @@ def demand_columns(cols: Mapping[str, Sequence], horizon: float, window: float =
     live = ~div
     t_re = c["t_reenter_f1"]
     ok = live & (t_re <= window)
-    over = np.isfinite(c["t_over_last"])  # runs with an over-limit sample (a property of the reference)
+    over = np.isfinite(c["t_over_last"])  # runs with an over-limit sample (of the case: reference and plant draw)
     dwell = over & (c["rest_s"] >= window)
     tail = over & (horizon - c["t_over_last"] >= window)
     out = {"runs": int(div.size), "diverged": int(np.sum(div)),
