@@ -31,13 +31,16 @@ def spow(d, p, eps=SPOW_EPS):
 SQRT_CHAIN_M = 0.5  # the exponent of every built-in preset: r = q^(−1/8) = rsqrt(√√q)
 
 
+def _root(q, m):
+    """q^((m−1)/4): rsqrt(√√q) for the static m = 0.5, else one log and one exp."""
+    if isinstance(m, float) and m == SQRT_CHAIN_M:
+        return jax.lax.rsqrt(jnp.sqrt(jnp.sqrt(q)))
+    return jnp.exp((0.25 * (m - 1.0)) * jnp.log(q))
+
+
 def _pair(d, m, eps):
     """(spow(d, (m+1)/2), spow(d, m)) from one log and one exp (the value of ``spow_pair``)."""
-    q = d * d + eps * eps
-    if isinstance(m, float) and m == SQRT_CHAIN_M:
-        r = jax.lax.rsqrt(jnp.sqrt(jnp.sqrt(q)))
-    else:
-        r = jnp.exp((0.25 * (m - 1.0)) * jnp.log(q))
+    r = _root(d * d + eps * eps, m)
     dr = d * r
     return dr, dr * r
 
@@ -46,10 +49,7 @@ def _slopes(d, m, eg):
     """d/dd of the pair with the smoothing radius eg in place of ε: r_g·(1 + (m−1)/2·d²/q_g) and
     r_g²·(1 + (m−1)·d²/q_g), q_g = d² + eg², r_g = q_g^((m−1)/4); the exact slopes wherever |d| ≫ eg."""
     qg = d * d + eg * eg
-    if isinstance(m, float) and m == SQRT_CHAIN_M:
-        rg = jax.lax.rsqrt(jnp.sqrt(jnp.sqrt(qg)))
-    else:
-        rg = jnp.exp((0.25 * (m - 1.0)) * jnp.log(qg))
+    rg = _root(qg, m)
     s = d * d / qg
     return rg * (1.0 + 0.5 * (m - 1.0) * s), rg * rg * (1.0 + (m - 1.0) * s)
 
