@@ -575,8 +575,8 @@ def test_demand_counts_the_disturbance_torques(default):
     """A sample needs more than u_max when the reference's rigid-body torque *less the draw's disturbance
     torques* (they add to J·θ̈ in the plant) exceeds it: a slow sine well within the limit, with a load
     step of −(u_max + 5) N·m at 0.1 s, is over the limit from the step on and not before (and, with the
-    reference's own demand, never); a draw without disturbances gives the same bits with and without t."""
-    from anfc_jax.sim import metrics
+    reference's own demand, never); a draw without disturbances gives the same bits with and without them."""
+    from anfc_jax.sim import metrics, plant
 
     pl = default.plant
     ref = references.sine(0.01, 2.0, ramp=0.0)
@@ -584,9 +584,10 @@ def test_demand_counts_the_disturbance_torques(default):
     _, v, a = jax.vmap(lambda s: references.value_and_derivatives(ref, s))(t)
     own = metrics.demand_of(v, a, pl)
     assert float(jnp.max(own)) < 0.1 * pl.u_max
-    np.testing.assert_array_equal(np.asarray(metrics.demand_of(v, a, pl, t)), np.asarray(own))
+    np.testing.assert_array_equal(np.asarray(metrics.demand_of(v, a, pl, plant.disturbances_at(t, pl))),
+                                  np.asarray(own))
     step = pl._replace(dl_step=-(pl.u_max + 5.0), dl_t_step=0.1)
-    with_d = np.asarray(metrics.demand_of(v, a, step, t))
+    with_d = np.asarray(metrics.demand_of(v, a, step, plant.disturbances_at(t, step)))
     np.testing.assert_allclose(with_d[t >= 0.1], np.abs(np.asarray((pl.J_m + pl.J_l) * a + (pl.b_m + pl.b_l) * v)
                                                           + pl.u_max + 5.0)[t >= 0.1] + pl.Fc_m + pl.Fc_l, rtol=1e-12)
     assert np.array_equal(with_d > pl.u_max, np.asarray(t >= 0.1))

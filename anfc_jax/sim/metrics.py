@@ -14,8 +14,6 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .plant import disturbances_at
-
 
 class Acc(NamedTuple):
     n: jnp.ndarray  # samples seen
@@ -131,16 +129,16 @@ def demand_init(dtype) -> DemandAcc:
     return DemandAcc(z, inf, -inf, z, z, -inf, -inf)
 
 
-def demand_of(xd_dot, xd_ddot, plant, t=None):
+def demand_of(xd_dot, xd_ddot, plant, dist=None):
     """u_req(t) = |(J_m + J_l)·ẍ_d + (b_m + b_l)·ẋ_d − d_l(t) − d_m(t)| + F_c,m + F_c,l (N·m), the rigid-body
     torque the reference asks of the truth plant at t, the draw's disturbance torques included (they add to
-    J·θ̈ in the plant, so following x_d takes them away from u); without ``t`` the reference's own demand,
-    d = 0 (``experiments.feasibility``'s peak is its maximum: the demand axis scales the reference).
-    A draw without disturbances gives the same bits either way (d = 0 exactly)."""
+    J·θ̈ in the plant, so following x_d takes them away from u). ``dist``: (d_l, d_m) at t
+    (``plant.disturbances_at``; the loop passes the first RK4 stage's, which it carries); None: the
+    reference's own demand, d = 0 (``experiments.feasibility``'s peak is its maximum: the demand axis scales
+    the reference). A draw without disturbances gives the same bits either way (d = 0 exactly)."""
     need = (plant.J_m + plant.J_l) * xd_ddot + (plant.b_m + plant.b_l) * xd_dot
-    if t is not None:
-        d_l, d_m = disturbances_at(t, plant)
-        need = need - (d_l + d_m)
+    if dist is not None:
+        need = need - (dist[0] + dist[1])
     return jnp.abs(need) + (plant.Fc_m + plant.Fc_l)
 
 

@@ -222,13 +222,14 @@ def _scan_rollout(controller, cfg: SimConfig, params, plant: PlantParams, ref,
 
     def body(carry, k):
         lc, acc, dem = carry
+        dist_t = None if lc.dist is None else lc.dist[0]  # (d_l, d_m) at t_k: the step's first RK4 stage's
         lc, o = step(params, lc, k)
         F = funnel.boundary(o.t, spec.phi0, spec.phiinf, spec.a).F
         viol, depth = funnel.violation(o.e, F)
         acc = metrics.acc_update(acc, o.t, o.t >= cfg.transient, o.e, viol, depth, o.u, o.div_new, cfg.h,
                                   plant.u_max)
         if cfg.demand:
-            over = metrics.demand_of(o.xd_dot, o.xd_ddot, plant, o.t) > plant.u_max  # the disturbances included
+            over = metrics.demand_of(o.xd_dot, o.xd_ddot, plant, dist_t) > plant.u_max  # the disturbances included
             dem = metrics.demand_update(dem, o.t, o.e[0], viol[0], over, o.div_new)
         rec = Record(o.t, o.x, o.xd, o.xd_dot, o.u, o.u_cmd, o.e, F, viol, o.wnorm, o.div,
                      o.x_meas) if cfg.record else None
